@@ -1,0 +1,169 @@
+"""The ``subsidence`` command line.
+
+Engine errors print as one line on stderr and exit with status 2; an
+interrupted run exits 130; anything unexpected prints one line (the traceback
+only with ``--debug``) and exits 1. This module imports no Qt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from core.errors import SubsidenceError
+
+log = logging.getLogger("subsidence.cli")
+
+EXIT_ERROR = 2
+EXIT_INTERNAL = 1
+EXIT_INTERRUPTED = 130
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+class _ConsoleProgress:
+    """Prints a progress line on stderr when the stage changes or every few seconds."""
+
+    def __init__(self, enabled: bool, every_s: float = 2.0) -> None:
+        self.enabled = enabled
+        self.every_s = every_s
+        self._stage = None
+        self._last = 0.0
+
+    def __call__(self, fraction: float, message: str) -> None:
+        if not self.enabled:
+            return
+        stage = message.split(":")[0]
+        now = time.monotonic()
+        if stage != self._stage or now - self._last >= self.every_s:
+            print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr, flush=True)
+            self._stage, self._last = stage, now
+
+
+def _number(text: str) -> float:
+    """A finite float; range checks are the engine's, so their messages are uniform."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="subsidence",
+        description="Vertical ground displacement between two UAV point-cloud epochs.")
+    parser.add_argument("--debug", action="store_true",
+                        help="show tracebacks of unexpected errors")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="compute node displacements between two epochs",
+                         description="Compute node displacements between two LAS/LAZ epochs "
+                                     "and write displacement.csv, displacement.tif and run.json.")
+    run.add_argument("epoch1", nargs="?", help="LAS/LAZ file of epoch 1")
+    run.add_argument("epoch2", nargs="?", help="LAS/LAZ file of epoch 2")
+    run.add_argument("--region", help="region polygon: GeoJSON, WKT, shapefile or GeoPackage "
+                                      "(a path, or inline WKT)")
+    run.add_argument("--out", required=True, type=Path, help="output folder")
+    run.add_argument("--demo", action="store_true",
+                     help="run on the built-in synthetic demo scene instead of files")
+    run.add_argument("--method", choices=("unet", "none"), default="unet",
+                     help="unet (the paper's algorithm) or none (no filtering); default unet")
+    run.add_argument("--ulim", type=_number, default=0.20,
+                     help="uncertainty limit in metres (default 0.20)")
+    run.add_argument("--spacing", type=_number, default=10.0,
+                     help="node spacing in metres (default 10)")
+    run.add_argument("--origin", type=_number, nargs=2, metavar=("X", "Y"),
+                     default=(0.0, 0.0), help="a point of the node lattice (default 0 0)")
+    run.add_argument("--model", type=Path, help="U-Net checkpoint (default: the shipped model)")
+    run.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
+    run.add_argument("--batch-size", type=int, default=32, help="patches per forward pass")
+    run.add_argument("--crs", help="CRS of epochs whose files carry none, e.g. EPSG:2180")
+    run.add_argument("--region-crs", help="CRS of the region polygon if its file has none")
+    run.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    run.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    run.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
+    run.set_defaults(func=cmd_run)
+    return parser
+
+
+def _demo_inputs(tmp: Path) -> tuple[Path, Path, Path]:
+    from core.synthetic import SceneSpec, write_scene
+
+    paths = write_scene(tmp, SceneSpec())
+    return paths["epoch1"], paths["epoch2"], paths["region"]
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``subsidence run``."""
+    from core import pipeline
+    from core.config import PipelineConfig
+    from core.errors import ParameterError
+    from core.export import check_outputs, write_outputs
+
+    config = PipelineConfig(method=args.method, ulim=args.ulim, node_spacing=args.spacing,
+                            node_origin=tuple(args.origin), device=args.device,
+                            batch_size=args.batch_size)
+    check_outputs(args.out, args.overwrite)
+    if args.demo:
+        if args.epoch1 or args.epoch2 or args.region:
+            raise ParameterError("--demo takes no epoch files and no --region")
+    elif not (args.epoch1 and args.epoch2 and args.region):
+        raise ParameterError("give EPOCH1 EPOCH2 and --region REGION (or --demo)")
+    progress = _ConsoleProgress(enabled=not args.quiet)
+    with tempfile.TemporaryDirectory(prefix="subsidence-demo-") as tmp:
+        if args.demo:
+            progress(0.0, "Writing the synthetic demo scene")
+            epoch1, epoch2, region = _demo_inputs(Path(tmp))
+        else:
+            epoch1, epoch2, region = args.epoch1, args.epoch2, args.region
+        result = pipeline.run(epoch1, epoch2, region, config, model=args.model, crs=args.crs,
+                              region_crs=args.region_crs, progress=progress)
+        record = {**result.record, "command": sys.argv, "demo": bool(args.demo)}
+        written = write_outputs(args.out, result.displacement, result.crs, record,
+                                overwrite=args.overwrite)
+    if not args.quiet:
+        summary = result.record["summary"]
+        parts = ", ".join(f"{k} {v}" for k, v in summary.items() if k != "nodes")
+        print(f"{summary['nodes']} nodes ({parts}); wrote {', '.join(str(p) for p in written)}",
+              file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``subsidence`` script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING
+    if getattr(args, "quiet", False):
+        level = logging.ERROR
+    elif getattr(args, "verbose", False) or args.debug:
+        level = logging.INFO if not args.debug else logging.DEBUG
+    logging.basicConfig(level=level, format="subsidence: %(levelname)s: %(message)s")
+    try:
+        return args.func(args)
+    except SubsidenceError as exc:
+        print(f"subsidence: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("subsidence: interrupted; no output was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # the last line of defence: one line, never a traceback
+        if args.debug:
+            raise
+        print(f"subsidence: internal error: {type(exc).__name__}: {_one_line(exc)} "
+              "(rerun with --debug for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""Per-node network inference (paper, 2.1.4).
+
+For each node the ``patch_cells`` × ``patch_cells`` window of ``hdgauss``
+centred on it goes through the U-Net, which returns the correction and
+``ln σ²`` of the ``output_cells`` × ``output_cells`` cells of the node's square.
+Patches are cut and run in bounded batches, so memory does not grow with the
+number of nodes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.config import PipelineConfig
+from core.errors import ParameterError
+from core.nodes import NodeSquares
+from core.progress import Progress
+
+
+def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray, model,
+                    config: PipelineConfig, device=None, progress: Progress | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Corrections and log-variances of the cells of selected node squares.
+
+    Parameters
+    ----------
+    hdgauss : ndarray of float32
+        The network input raster, on ``squares.grid``.
+    squares : NodeSquares
+        Node squares on that raster.
+    which : ndarray of bool
+        Nodes to infer; the rows of the others are ``NaN``.
+    model : torch.nn.Module
+        The U-Net, in eval mode, on ``device``.
+    config : PipelineConfig
+        Patch and output sizes, batch size.
+    device : torch.device, optional
+        Where ``model`` lives (default: its parameters' device).
+    progress : Progress, optional
+        Reported and checked for cancellation after every batch.
+
+    Returns
+    -------
+    correction, log_variance : ndarray of float32, shape (n_nodes, output_cells²)
+    """
+    import torch
+
+    progress = progress or Progress()
+    if device is None:
+        device = next(model.parameters()).device
+    n = len(squares.row)
+    cells = config.output_cells ** 2
+    correction = np.full((n, cells), np.nan, dtype=np.float32)
+    log_variance = np.full((n, cells), np.nan, dtype=np.float32)
+    todo = np.flatnonzero(which)
+    half = config.patch_cells // 2
+    r, c = squares.row[todo], squares.col[todo]
+    if todo.size and (r.min() < half or c.min() < half or r.max() + half > hdgauss.shape[0]
+                      or c.max() + half > hdgauss.shape[1]):
+        raise ParameterError(
+            f"the {hdgauss.shape[0]} x {hdgauss.shape[1]} raster does not hold every "
+            f"{config.patch_cells}-cell patch; its margin is too small")
+    k = np.arange(config.patch_cells) - config.patch_cells // 2
+    with torch.inference_mode():
+        for start in range(0, todo.size, config.batch_size):
+            batch = todo[start:start + config.batch_size]
+            rows = squares.row[batch, None, None] + k[None, :, None]
+            cols = squares.col[batch, None, None] + k[None, None, :]
+            patches = hdgauss[rows, cols]
+            x = torch.from_numpy(np.ascontiguousarray(patches[:, None], dtype=np.float32))
+            y = model(x.to(device)).float().cpu().numpy()
+            correction[batch] = y[:, 0].reshape(batch.size, cells)
+            log_variance[batch] = y[:, 1].reshape(batch.size, cells)
+            progress.step((start + batch.size) / todo.size,
+                          f"U-Net: {start + batch.size} of {todo.size} patches")
+    return correction, log_variance
