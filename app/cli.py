@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -139,16 +140,60 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _isolate_native_stderr() -> Path | None:
+    """Keep native libraries' stderr writes (e.g. Rust panic reports) off the terminal.
+
+    Python's ``sys.stderr`` moves to a duplicate of the terminal, and file
+    descriptor 2, which native code writes to directly, goes to a temporary
+    file; ``--debug`` prints that file at exit. Does nothing when ``sys.stderr``
+    is not file descriptor 2 (e.g. under a test's capture).
+    """
+    try:
+        if sys.stderr.fileno() != 2:
+            return None
+    except (AttributeError, OSError, ValueError):
+        return None
+    sys.stderr.flush()
+    terminal = os.dup(2)
+    fd, path = tempfile.mkstemp(prefix="subsidence-native-", suffix=".log")
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stderr = os.fdopen(terminal, "w", buffering=1, encoding=sys.stderr.encoding,
+                           errors="backslashreplace")
+    return Path(path)
+
+
+def _report_native_stderr(path: Path | None, show: bool) -> None:
+    if path is None:
+        return
+    text = path.read_text(errors="replace").strip()
+    if show and text:
+        print(f"subsidence: native library output:\n{text}", file=sys.stderr)
+    path.unlink(missing_ok=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``subsidence`` script; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    native = _isolate_native_stderr()
+    try:
+        return _dispatch(args)
+    finally:
+        _report_native_stderr(native, args.debug)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    """Configure logging, run the subcommand and map failures to exit statuses."""
     level = logging.WARNING
     if getattr(args, "quiet", False):
         level = logging.ERROR
     elif getattr(args, "verbose", False) or args.debug:
         level = logging.INFO if not args.debug else logging.DEBUG
     logging.basicConfig(level=level, format="subsidence: %(levelname)s: %(message)s")
+    if level > logging.INFO:
+        # laspy logs each LAZ backend it tries and drops; our own error says what failed.
+        logging.getLogger("laspy").setLevel(logging.CRITICAL)
     try:
         return args.func(args)
     except SubsidenceError as exc:

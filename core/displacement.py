@@ -8,8 +8,8 @@ square's ``uni`` cells are empty in either epoch. ``dz = z2 − z1``.
 
 :func:`rethreshold` recomputes every node for a new ``ulim`` from the cached
 per-cell predictions. Each epoch's cells are sorted once by corrected value;
-for a threshold, a running count of the passing cells along each sorted row
-locates the median directly, so a slider move costs a few vectorised passes
+for a threshold, the positions of the passing cells in those sorted rows
+give the medians directly, so a slider move costs a few vectorised passes
 over ``(nodes, 400)`` arrays and no network pass.
 """
 
@@ -96,16 +96,20 @@ def _masked_sorted_median(sorted_values: np.ndarray, passing: np.ndarray
     """Median of the passing entries of each row of an ascending-sorted array.
 
     Returns the medians (``NaN`` where nothing passes) and the passing counts.
-    Equals ``np.median`` of each row's passing subset.
+    Equals ``np.median`` of each row's passing subset. The flat positions of
+    the passing entries come out in row order, so each row's middle entries
+    are found by offsetting into that list (no per-row scan or sort).
     """
-    rank = np.cumsum(passing, axis=1, dtype=np.int32)
-    k = rank[:, -1]
-    lo = np.argmax(rank >= ((k + 1) // 2)[:, None], axis=1)
-    hi = np.argmax(rank >= (k // 2 + 1)[:, None], axis=1)
-    rows = np.arange(sorted_values.shape[0])
-    with np.errstate(invalid="ignore"):
-        median = 0.5 * (sorted_values[rows, lo] + sorted_values[rows, hi])
-    return np.where(k > 0, median, np.nan), k
+    at = np.flatnonzero(passing)
+    k = np.count_nonzero(passing, axis=1)
+    before = np.cumsum(k) - k
+    has = k > 0
+    lo = at[(before + (k - 1) // 2)[has]]
+    hi = at[(before + k // 2)[has]]
+    flat = sorted_values.ravel()
+    median = np.full(k.shape, np.nan)
+    median[has] = 0.5 * (flat[lo] + flat[hi])
+    return median, k
 
 
 def median_of_passing(cells: EpochCells, ulim: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -156,6 +156,7 @@ def read_region(source: str | Path, target_crs: CRS | None,
         The polygon's CRS cannot be brought into ``target_crs``.
     """
     warnings: list[str] = []
+    is_geojson = False
     text = str(source).strip()
     if text.upper().startswith(_WKT_PREFIXES):
         label = "WKT"
@@ -177,6 +178,7 @@ def read_region(source: str | Path, target_crs: CRS | None,
                 raise RegionError(f"{path}: cannot read region file ({exc})") from None
             stripped = content.lstrip()
             if stripped.startswith("{"):
+                is_geojson = True
                 try:
                     geom, crs = _geojson_geometry(json.loads(content), label)
                 except json.JSONDecodeError as exc:
@@ -192,9 +194,9 @@ def read_region(source: str | Path, target_crs: CRS | None,
     if region_crs is not None:
         crs = _parse_crs(region_crs, label)
     geom = _polygonal(geom, label, warnings)
-    if crs is None and target_crs is not None and target_crs.is_projected \
+    if is_geojson and crs is None and target_crs is not None and target_crs.is_projected \
             and _looks_geographic(geom):
-        # RFC 7946 GeoJSON is lon/lat by definition; WKT in degrees can only be that too.
+        # RFC 7946 GeoJSON is lon/lat by definition; older files state their CRS instead.
         crs = CRS.from_epsg(4326)
         msg = f"{label}: polygon carries no CRS and its coordinates look like lon/lat; read as EPSG:4326"
         warnings.append(msg)

@@ -124,10 +124,8 @@ def _load_model(path: Path | None, config: PipelineConfig):
                 f"no default model at {path}; pass --model PATH or use --method none")
         raise ModelError(f"{path}: model checkpoint does not exist")
     device = network.select_device(config.device)
-    loaded = network.load_checkpoint(path, device=device, expect={
-        "cell_size": config.cell_size, "patch_cells": config.patch_cells,
-        "output_cells": config.output_cells, "gauss_size_cells": config.gauss_size_cells,
-        "gauss_sigma_cells": config.gauss_sigma_cells})
+    loaded = network.load_checkpoint(path, device=device,
+                                     expect=network.expected_convention(config))
     return loaded, device
 
 
@@ -204,10 +202,10 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
         epochs = reading.reconcile_crs(info1, info2)
         work_crs = epochs.crs
         reg = read_region(region, work_crs, region_crs)
-        nodes = make_nodes(reg, config)
-        grid = raster_grid(nodes, config, work_crs)
         _check_coverage(reading.extent_in(info1, work_crs), reading.extent_in(info2, work_crs),
                         reg)
+        nodes = make_nodes(reg, config)
+        grid = raster_grid(nodes, config, work_crs)
         loaded = device = None
         if config.method == "unet":
             loaded, device = _load_model(model, config)

@@ -1,0 +1,61 @@
+"""Time re-thresholding (the ulim slider) for many nodes from cached predictions.
+
+Usage: python bench/rethreshold.py [--nodes 10000] [--repeat 50]
+
+Prints the one-off cost of preparing the cache and the cost of one
+re-threshold, which must stay well under 50 ms for 20 slider updates/s.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from core.config import PipelineConfig
+from core.displacement import EpochCells, rethreshold, unet_displacement
+from core.nodes import NodeGrid
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--nodes", type=int, default=10_000)
+    parser.add_argument("--repeat", type=int, default=50)
+    args = parser.parse_args()
+    n, config = args.nodes, PipelineConfig()
+    rng = np.random.default_rng(0)
+    cells = config.output_cells ** 2
+
+    def epoch():
+        uni = 250 + rng.normal(scale=0.3, size=(n, cells))
+        corr = rng.gamma(1.0, 0.2, size=(n, cells)).astype(np.float32)
+        logvar = rng.normal(-3.5, 1.0, size=(n, cells)).astype(np.float32)
+        return uni, corr, logvar
+
+    raw = [epoch(), epoch()]
+    t = time.perf_counter()
+    pred = tuple(EpochCells.build(*r, config.max_correction) for r in raw)
+    t_build = time.perf_counter() - t
+    nodes = NodeGrid(np.arange(n), np.zeros(n, dtype=np.int64), 10.0, (0.0, 0.0), None)
+    result = unet_displacement(nodes, np.full(n, cells), np.full(n, cells), pred, config)
+    ulims = np.linspace(0.05, 0.5, args.repeat)
+    t = time.perf_counter()
+    for ulim in ulims:
+        result = rethreshold(result, float(ulim))
+    per = (time.perf_counter() - t) / args.repeat
+
+    # The obvious alternative, for scale: a masked nanmedian over the raw cells.
+    t = time.perf_counter()
+    for (uni, corr, logvar) in raw:
+        u = np.sqrt(np.exp(logvar))
+        v = np.where((u < 0.2) & (np.abs(corr) <= 5), uni - corr, np.nan)
+        np.nanmedian(v, axis=1)
+    naive = time.perf_counter() - t
+
+    print(f"nodes: {n}, cells per node: {cells}")
+    print(f"cache build (once per run): {t_build * 1e3:.1f} ms")
+    print(f"rethreshold: {per * 1e3:.2f} ms per call ({1 / per:.0f} updates/s)")
+    print(f"masked np.nanmedian, same work: {naive * 1e3:.2f} ms (ratio {naive / per:.1f}x)")
+
+
+if __name__ == "__main__":
+    main()

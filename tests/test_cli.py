@@ -1,0 +1,109 @@
+"""The command line: outputs of a good run, and one-line exit-2 errors that write nothing."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from conftest import BARE, shared
+from core.synthetic import epoch_points, write_las
+
+
+def _run(capsys, *argv):
+    rc = main(["run", *map(str, argv)])
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, err
+
+
+def test_good_run_writes_the_three_outputs(tmp_path, capsys, bare_pair):
+    out = tmp_path / "out"
+    rc, err = _run(capsys, bare_pair["epoch1"], bare_pair["epoch2"], "--region",
+                   bare_pair["region"], "--out", out, "--method", "none", "-q")
+    assert rc == 0 and err == []
+    assert sorted(p.name for p in out.iterdir()) == ["displacement.csv", "displacement.tif",
+                                                     "run.json"]
+    record = json.loads((out / "run.json").read_text())
+    assert record["summary"]["ok"] == 9
+    # a second run refuses to overwrite, and says how to
+    rc, err = _run(capsys, bare_pair["epoch1"], bare_pair["epoch2"], "--region",
+                   bare_pair["region"], "--out", out, "--method", "none", "-q")
+    assert rc == 2 and len(err) == 1 and "--overwrite" in err[0]
+
+
+@pytest.fixture(scope="module")
+def far_epoch(tmp_path_factory):
+    """The bare scene moved 1 km east: it overlaps neither the other epoch nor the region."""
+    x, y, z = epoch_points(BARE, 1)
+    path = tmp_path_factory.mktemp("far") / "far.las"
+    write_las(path, x + 1000.0, y, z, BARE.crs)
+    return path
+
+
+def _bad_cases(tmp_path, bare_pair, far_epoch):
+    good = bare_pair["epoch1"]
+    region = bare_pair["region"]
+    text = tmp_path / "notes.las"
+    text.write_text("this is not a point cloud\n")
+    return {
+        "missing file": ([tmp_path / "missing.las", good, "--region", region], "does not exist"),
+        "not a LAS file": ([text, good, "--region", region], "LAS"),
+        "truncated": ([shared("format_edge_cases/pdal/1.2-with-color-clipped_truncated.las"),
+                       good, "--region", region], "1065"),
+        "lazrs panic": ([shared("format_edge_cases/pdal/simple-laszip-compressor-version-1.2r0.laz"),
+                         good, "--region", region], ""),
+        "zero points": ([shared("format_edge_cases/pdal/no-points.las"), good, "--region", region],
+                        ""),
+        "no overlap": ([good, far_epoch, "--region", region], "overlap"),
+        "region outside data": ([good, bare_pair["epoch2"], "--region",
+                                 "POLYGON ((0 0, 50 0, 50 50, 0 50, 0 0))"], "outside"),
+        "conflicting CRSs": ([shared("format_edge_cases/pdal/simple.las"),
+                              shared("format_edge_cases/pdal/autzen-utm.las"),
+                              "--region", "POLYGON ((636000 849000, 637000 849000, "
+                                          "637000 850000, 636000 849000))"], "CRS"),
+        "empty polygon": ([good, bare_pair["epoch2"], "--region", "POLYGON EMPTY"], "empty"),
+        "invalid polygon text": ([good, bare_pair["epoch2"], "--region", "POLYGON ((1 2"], "WKT"),
+        "ulim zero": ([good, bare_pair["epoch2"], "--region", region, "--ulim", "0"], "ulim"),
+        "ulim negative": ([good, bare_pair["epoch2"], "--region", region, "--ulim", "-0.1"],
+                          "ulim"),
+    }
+
+
+CASES = ["missing file", "not a LAS file", "truncated", "lazrs panic", "zero points",
+         "no overlap", "region outside data", "conflicting CRSs", "empty polygon",
+         "invalid polygon text", "ulim zero", "ulim negative"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(case, tmp_path, capsys, bare_pair,
+                                                         far_epoch):
+    argv, expect = _bad_cases(tmp_path, bare_pair, far_epoch)[case]
+    out = tmp_path / "out"
+    rc, err = _run(capsys, *argv, "--out", out, "--method", "none", "-q")
+    assert rc == 2, err
+    assert len(err) == 1 and err[0].startswith("subsidence: error: "), err
+    assert expect in err[0]
+    assert not out.exists()
+
+
+def test_garbage_vlr_count_neither_hangs_nor_prints_a_traceback(tmp_path, bare_pair):
+    bad = shared("format_edge_cases/pdal/garbage_nVariableLength.las")
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "run", str(bad), str(bare_pair["epoch1"]),
+         "--region", bare_pair["region"], "--out", str(tmp_path / "out"), "-q"],
+        capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("subsidence: error: ")
+    assert not (tmp_path / "out").exists()
+
+
+def test_demo_runs(tmp_path, capsys):
+    rc, err = _run(capsys, "--demo", "--method", "none", "--out", tmp_path / "demo", "-q")
+    assert rc == 0, err
+    rows = (tmp_path / "demo" / "displacement.csv").read_text().splitlines()
+    assert len(rows) == 26                       # header + the 5 x 5 nodes of the 40 m square
+    dz = np.array([float(r.split(",")[5]) for r in rows[1:] if r.split(",")[5]])
+    assert dz.min() < -0.3                        # the basin shows

@@ -1,0 +1,80 @@
+"""End-to-end invariants of a run on tiny synthetic epochs."""
+
+import numpy as np
+import pytest
+
+from core.config import PipelineConfig
+from core.displacement import rethreshold
+from core.pipeline import run
+from core.synthetic import SceneSpec, subsidence, write_scene
+
+
+def test_identical_epochs_give_zero_with_both_methods(bare_pair, random_model):
+    for method in ("none", "unet"):
+        res = run(bare_pair["epoch1"], bare_pair["epoch1"], bare_pair["region"],
+                  PipelineConfig(method=method), model=random_model)
+        d = res.displacement
+        assert d.determined.sum() == 9
+        assert (d.dz[d.determined] == 0).all()
+
+
+def test_known_lowering_comes_back_with_none(bare_pair):
+    res = run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"],
+              PipelineConfig(method="none"))
+    d = res.displacement
+    assert d.determined.all()
+    np.testing.assert_allclose(d.dz, -0.30, atol=1e-9)
+
+
+def test_known_lowering_comes_back_with_a_zero_correction_unet(bare_pair, zero_model):
+    res = run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"],
+              PipelineConfig(method="unet"), model=zero_model)
+    d = res.displacement
+    assert d.determined.all()
+    np.testing.assert_allclose(d.dz, -0.30, atol=1e-6)
+    np.testing.assert_allclose(d.u1, 0.1, rtol=1e-5)
+    # ulim below the model's u rejects every cell; no network pass is needed to see it
+    tight = rethreshold(d, 0.05)
+    assert (tight.status == "uncertain").all()
+    assert (rethreshold(tight, 0.2).dz == d.dz).all()
+
+
+def test_run_record_and_progress(bare_pair, zero_model):
+    seen = []
+    res = run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"],
+              PipelineConfig(method="unet"), model=zero_model,
+              progress=lambda f, m: seen.append((f, m)))
+    fractions = [f for f, _ in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    rec = res.record
+    assert rec["inputs"]["epoch1"]["point_count"] > 0
+    assert rec["crs"]["epsg"] == 2180
+    assert rec["model"]["sha256"] and rec["parameters"]["ulim"] == 0.2
+    assert {"grid_epoch1", "inference_epoch2", "total"} <= set(rec["timings_s"])
+
+
+def test_cancel_stops_the_run(bare_pair):
+    from core.errors import CancelledError
+
+    calls = []
+
+    def cancelled():
+        calls.append(1)
+        return len(calls) > 2
+
+    with pytest.raises(CancelledError):
+        run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"],
+            PipelineConfig(method="none", chunk_points=50_000), cancelled=cancelled)
+
+
+def test_basin_is_measured_on_bare_ground_with_none(tmp_path):
+    """A 0.8 m Knothe basin on bare ground is recovered to a few centimetres."""
+    spec = SceneSpec(seed=5, size=30.0, margin=11.0, density=700.0, crop_fraction=0.0,
+                     hole_fraction=0.0)
+    paths = write_scene(tmp_path, spec, compress=False)
+    d = run(paths["epoch1"], paths["epoch2"], paths["region"],
+            PipelineConfig(method="none")).displacement
+    truth = subsidence(spec, d.nodes.x, d.nodes.y)
+    assert d.determined.all()
+    assert np.abs(d.dz - truth).max() < 0.05
+    assert truth.min() < -0.5
