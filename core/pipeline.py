@@ -8,6 +8,7 @@ work, so bad input fails in well under a second.
 from __future__ import annotations
 
 import logging
+import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ import core
 from core import reading
 from core.config import PipelineConfig
 from core.displacement import Displacement, EpochCells, baseline_displacement, unet_displacement
-from core.errors import EmptyDataError, ModelError
+from core.errors import EmptyDataError, ModelError, ParameterError
 from core.grid import GridSpec
 from core.gridding import Uni, UniAccumulator
 from core.nodes import NodeGrid, NodeSquares, Region, make_nodes, read_region
@@ -92,6 +93,37 @@ def raster_grid(nodes: NodeGrid, config: PipelineConfig, crs: CRS | None) -> Gri
     return GridSpec.covering(nodes.x.min() - pad, nodes.y.min() - pad,
                              nodes.x.max() + pad, nodes.y.max() + pad,
                              config.cell_size, crs, align=config.sparse_cell)
+
+
+#: Peak bytes held per ``uni`` cell, by method: the U-Net path keeps the raw and
+#: cleaned ``uni`` (float64), counts, the inpainting workspace, ``hgauss`` and the
+#: float32 ``hdgauss``; the baseline only ``uni``, counts and the square owners.
+_BYTES_PER_CELL = {"unet": 64, "none": 24}
+#: Share of the available memory a run may plan to use.
+_MEMORY_SHARE = 0.8
+
+
+def _available_memory() -> int:
+    """Bytes of memory available to new allocations (``MemAvailable`` on Linux)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def _check_memory(grid: GridSpec, config: PipelineConfig) -> None:
+    """Refuse, before reading, a raster that would not fit in memory."""
+    need = grid.nrows * grid.ncols * _BYTES_PER_CELL[config.method]
+    have = _available_memory()
+    if need > _MEMORY_SHARE * have:
+        raise ParameterError(
+            f"the region needs a {grid.nrows} x {grid.ncols} cell raster (about "
+            f"{need / 2**30:.1f} GiB), more than the {have / 2**30:.1f} GiB of memory "
+            "available; process a smaller region")
 
 
 def _overlap(a, b) -> bool:
@@ -206,6 +238,7 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
                         reg)
         nodes = make_nodes(reg, config)
         grid = raster_grid(nodes, config, work_crs)
+        _check_memory(grid, config)
         loaded = device = None
         if config.method == "unet":
             loaded, device = _load_model(model, config)

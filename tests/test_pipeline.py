@@ -10,9 +10,13 @@ from core.synthetic import SceneSpec, subsidence, write_scene
 
 
 def test_identical_epochs_give_zero_with_both_methods(bare_pair, random_model):
+    """Even an untrained network gives exactly zero on one epoch twice.
+
+    Its ln σ² is near 0 (u near 1 m), so ``ulim`` is opened up to let cells through.
+    """
     for method in ("none", "unet"):
         res = run(bare_pair["epoch1"], bare_pair["epoch1"], bare_pair["region"],
-                  PipelineConfig(method=method), model=random_model)
+                  PipelineConfig(method=method, ulim=10.0), model=random_model)
         d = res.displacement
         assert d.determined.sum() == 9
         assert (d.dz[d.determined] == 0).all()
