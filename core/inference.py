@@ -53,19 +53,14 @@ def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray
     correction = np.full((n, cells), np.nan, dtype=np.float32)
     log_variance = np.full((n, cells), np.nan, dtype=np.float32)
     todo = np.flatnonzero(which)
-    half = config.patch_cells // 2
-    r, c = squares.row[todo], squares.col[todo]
-    if todo.size and (r.min() < half or c.min() < half or r.max() + half > hdgauss.shape[0]
-                      or c.max() + half > hdgauss.shape[1]):
+    if not squares.fits[todo].all():
         raise ParameterError(
-            f"the {hdgauss.shape[0]} x {hdgauss.shape[1]} raster does not hold every "
-            f"{config.patch_cells}-cell patch; its margin is too small")
-    k = np.arange(config.patch_cells) - config.patch_cells // 2
+            f"{int((~squares.fits[todo]).sum())} of the requested node patches do not lie on "
+            f"the {hdgauss.shape[0]} x {hdgauss.shape[1]} raster")
     with torch.inference_mode():
         for start in range(0, todo.size, config.batch_size):
             batch = todo[start:start + config.batch_size]
-            rows = squares.row[batch, None, None] + k[None, :, None]
-            cols = squares.col[batch, None, None] + k[None, None, :]
+            rows, cols = squares.window_index(config.patch_cells, batch)
             patches = hdgauss[rows, cols]
             x = torch.from_numpy(np.ascontiguousarray(patches[:, None], dtype=np.float32))
             y = model(x.to(device)).float().cpu().numpy()

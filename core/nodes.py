@@ -286,7 +286,7 @@ def make_nodes(region: Region, config: PipelineConfig) -> NodeGrid:
 
 @dataclass(frozen=True)
 class NodeSquares:
-    """The ``uni`` cells of each node's square on a raster grid.
+    """The ``uni`` cells of each node's square and patch on a raster grid.
 
     Attributes
     ----------
@@ -298,44 +298,53 @@ class NodeSquares:
         of even side ``2k`` span ``k`` cells on each side of the node.
     half : int
         Half the square side in cells (10).
+    fits : ndarray of bool
+        Nodes whose whole network patch lies on the grid. The grid is cut to
+        the data, so the others lie outside it and are never evaluated.
     """
 
     grid: GridSpec
     row: np.ndarray
     col: np.ndarray
     half: int
+    fits: np.ndarray
 
     @classmethod
     def of(cls, nodes: NodeGrid, grid: GridSpec, config: PipelineConfig) -> NodeSquares:
-        """Locate the squares of ``nodes`` on ``grid``; all must lie inside it."""
+        """Locate the squares of ``nodes`` on ``grid``."""
         # Nodes sit on cell corners, so rounding (not flooring) recovers the corner exactly.
         col = np.rint(nodes.x / grid.res).astype(np.int64) - grid.col0
         row = grid.row0 - (np.rint(nodes.y / grid.res).astype(np.int64) - 1)
-        half = config.output_cells // 2
-        inside = (row - half >= 0) & (row + half <= grid.nrows) \
-            & (col - half >= 0) & (col + half <= grid.ncols)
-        if not inside.all():
-            raise ParameterError(
-                f"{int((~inside).sum())} node squares fall outside the {grid.nrows} x "
-                f"{grid.ncols} raster")
-        return cls(grid, row, col, half)
+        reach = config.patch_cells // 2
+        fits = (row - reach >= 0) & (row + reach <= grid.nrows) \
+            & (col - reach >= 0) & (col + reach <= grid.ncols)
+        return cls(grid, row, col, config.output_cells // 2, fits)
 
-    def window_index(self, size: int) -> tuple[np.ndarray, np.ndarray]:
-        """Index arrays ``(rows, cols)`` of shape ``(n, size, size)`` centred on the nodes."""
+    def window_index(self, size: int, which: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Index arrays ``(rows, cols)`` of shape ``(n, size, size)`` centred on nodes.
+
+        ``which`` (indices or a mask) selects nodes; they must fit the grid.
+        """
+        row = self.row if which is None else self.row[which]
+        col = self.col if which is None else self.col[which]
         k = np.arange(size) - size // 2
-        rows = self.row[:, None, None] + k[None, :, None]
-        cols = self.col[:, None, None] + k[None, None, :]
-        return rows, cols
+        return row[:, None, None] + k[None, :, None], col[:, None, None] + k[None, None, :]
 
-    def take(self, values: np.ndarray) -> np.ndarray:
-        """Values of each node's square as an ``(n, side*side)`` array."""
-        rows, cols = self.window_index(2 * self.half)
-        return values[rows, cols].reshape(len(self.row), -1)
+    def take(self, values: np.ndarray, fill) -> np.ndarray:
+        """Each node's square of ``values`` as an ``(n, side*side)`` array.
+
+        Rows of nodes that do not fit the grid hold ``fill``.
+        """
+        side = 2 * self.half
+        out = np.full((len(self.row), side * side), fill, dtype=values.dtype)
+        rows, cols = self.window_index(side, self.fits)
+        out[self.fits] = values[rows, cols].reshape(-1, side * side)
+        return out
 
     def owner(self) -> np.ndarray:
         """Raster of the node index owning each cell (``-1`` outside all squares)."""
         owner = np.full(self.grid.shape, -1, dtype=np.int32)
-        rows, cols = self.window_index(2 * self.half)
-        owner[rows, cols] = np.arange(len(self.row))[:, None, None]
+        rows, cols = self.window_index(2 * self.half, self.fits)
+        owner[rows, cols] = np.flatnonzero(self.fits)[:, None, None]
         return owner
-

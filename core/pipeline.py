@@ -87,12 +87,26 @@ def versions() -> dict[str, str]:
     return out
 
 
-def raster_grid(nodes: NodeGrid, config: PipelineConfig, crs: CRS | None) -> GridSpec:
-    """The ``uni`` grid: node squares plus the context margin, on whole sparse cells."""
+def raster_grid(nodes: NodeGrid, data_extent, config: PipelineConfig,
+                crs: CRS | None) -> GridSpec:
+    """The ``uni`` grid: node squares plus the context margin, cut to the data.
+
+    Cutting to the data (plus the margin) keeps empty ground beyond the cloud
+    out of the raster, where it would only cost memory and inpainting time;
+    nodes out there lie outside the data anyway. Edges fall on whole sparse
+    cells so the 1 m blocks of outlier removal line up.
+    """
     pad = config.square_size / 2 + config.margin
-    return GridSpec.covering(nodes.x.min() - pad, nodes.y.min() - pad,
-                             nodes.x.max() + pad, nodes.y.max() + pad,
-                             config.cell_size, crs, align=config.sparse_cell)
+    xmin = max(nodes.x.min() - pad, data_extent[0] - config.margin)
+    ymin = max(nodes.y.min() - pad, data_extent[1] - config.margin)
+    xmax = min(nodes.x.max() + pad, data_extent[2] + config.margin)
+    ymax = min(nodes.y.max() + pad, data_extent[3] + config.margin)
+    if xmin >= xmax or ymin >= ymax:
+        raise EmptyDataError(
+            f"no node of the region lies within {config.margin} m of the data "
+            f"({_box(data_extent)})")
+    return GridSpec.covering(xmin, ymin, xmax, ymax, config.cell_size, crs,
+                             align=config.sparse_cell)
 
 
 #: Peak bytes held per ``uni`` cell, by method: the U-Net path keeps the raw and
@@ -130,8 +144,11 @@ def _overlap(a, b) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
-def _check_coverage(extent1, extent2, region: Region) -> None:
-    """Refuse epochs that do not overlap, or a region outside the data, before reading."""
+def _check_coverage(extent1, extent2, region: Region) -> tuple[float, float, float, float]:
+    """Refuse epochs that do not overlap, or a region outside the data, before reading.
+
+    Returns the extent both epochs cover.
+    """
     if not _overlap(extent1, extent2):
         raise EmptyDataError(
             f"the epochs do not overlap: epoch 1 covers {_box(extent1)}, epoch 2 {_box(extent2)}")
@@ -140,6 +157,8 @@ def _check_coverage(extent1, extent2, region: Region) -> None:
             raise EmptyDataError(
                 f"the region {_box(region.geometry.bounds)} lies outside the data of epoch {i} "
                 f"({_box(ext)})")
+    return (max(extent1[0], extent2[0]), max(extent1[1], extent2[1]),
+            min(extent1[2], extent2[2]), min(extent1[3], extent2[3]))
 
 
 def _box(b) -> str:
@@ -189,7 +208,7 @@ def _grid_epoch(info, epoch_crs, grid: GridSpec, config: PipelineConfig, progres
 
 
 def _square_counts(uni: Uni, squares: NodeSquares) -> np.ndarray:
-    return (squares.take(uni.count) > 0).sum(axis=1)
+    return (squares.take(uni.count, 0) > 0).sum(axis=1)
 
 
 def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
@@ -234,10 +253,10 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
         epochs = reading.reconcile_crs(info1, info2)
         work_crs = epochs.crs
         reg = read_region(region, work_crs, region_crs)
-        _check_coverage(reading.extent_in(info1, work_crs), reading.extent_in(info2, work_crs),
-                        reg)
+        common = _check_coverage(reading.extent_in(info1, work_crs),
+                                 reading.extent_in(info2, work_crs), reg)
         nodes = make_nodes(reg, config)
-        grid = raster_grid(nodes, config, work_crs)
+        grid = raster_grid(nodes, common, config, work_crs)
         _check_memory(grid, config)
         loaded = device = None
         if config.method == "unet":
@@ -265,8 +284,8 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
         from core.smoothing import hdgauss
 
         limit = config.max_empty_fraction * config.output_cells ** 2
-        which = ((config.output_cells ** 2 - cells1) < limit) & \
-                ((config.output_cells ** 2 - cells2) < limit)
+        which = squares.fits & ((config.output_cells ** 2 - cells1) < limit) & \
+            ((config.output_cells ** 2 - cells2) < limit)
         cells = []
         for i, uni in enumerate(unis, start=1):
             base = 0.58 + (i - 1) * 0.20
@@ -278,7 +297,7 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
             with timer(f"inference_epoch{i}"):
                 corr, logvar = predict_squares(net_input, squares, which, loaded.model, config,
                                                device, prog.sub(base + 0.05, base + 0.20))
-            cells.append(EpochCells.build(squares.take(clean.uni.values), corr, logvar,
+            cells.append(EpochCells.build(squares.take(clean.uni.values, np.nan), corr, logvar,
                                           config.max_correction))
             del net_input, clean
         with timer("displacement"):

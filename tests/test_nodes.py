@@ -121,13 +121,16 @@ def test_wkt_file_and_shapefile(tmp_path):
 def test_node_squares_index_the_cells_around_each_node():
     """On a 5 cm grid, the square of node (10, 10) spans x 9.5..10.5 and y 9.5..10.5."""
     config = PipelineConfig()
-    grid = GridSpec.covering(0.0, 0.0, 19.99, 19.99, 0.05)
     nodes = make_nodes(read_region("POLYGON ((9 9, 11 9, 11 11, 9 11, 9 9))", None), config)
-    squares = NodeSquares.of(nodes, grid, config)
+    small = GridSpec.covering(6.0, 6.0, 13.99, 13.99, 0.05)
+    assert not NodeSquares.of(nodes, small, config).fits.any()   # 8 m < the 10.2 m patch
+    squares = NodeSquares.of(nodes, GridSpec.covering(0.0, 0.0, 19.99, 19.99, 0.05), config)
+    assert squares.fits.all()
+    grid = squares.grid
     cols, rows = np.meshgrid(np.arange(grid.ncols), np.arange(grid.nrows))
     cx = (grid.col0 + cols + 0.5) * grid.res            # cell centres
     cy = (grid.row0 - rows + 0.5) * grid.res
-    xs, ys = squares.take(cx)[0], squares.take(cy)[0]
+    xs, ys = squares.take(cx, np.nan)[0], squares.take(cy, np.nan)[0]
     assert xs.size == 400
     assert xs.min() == pytest.approx(9.525) and xs.max() == pytest.approx(10.475)
     assert ys.min() == pytest.approx(9.525) and ys.max() == pytest.approx(10.475)

@@ -82,3 +82,21 @@ def test_basin_is_measured_on_bare_ground_with_none(tmp_path):
     assert d.determined.all()
     assert np.abs(d.dz - truth).max() < 0.05
     assert truth.min() < -0.5
+
+
+def test_region_larger_than_the_data(bare_pair, zero_model):
+    """Nodes east of the cloud are outside_data; the raster stops at the data plus margin."""
+    from conftest import BARE
+
+    x0, y0 = BARE.origin
+    wide = (f"POLYGON (({x0} {y0}, {x0 + 80} {y0}, {x0 + 80} {y0 + 20}, {x0} {y0 + 20}, "
+            f"{x0} {y0}))")
+    res = run(bare_pair["epoch1"], bare_pair["epoch2"], wide, PipelineConfig(method="unet"),
+              model=zero_model)
+    d = res.displacement
+    east = d.nodes.x > x0 + 20 + BARE.margin
+    assert (d.status[east] == "outside_data").all()
+    assert (d.status[d.nodes.x <= x0 + 20] == "ok").all()
+    np.testing.assert_allclose(d.dz[d.determined], -0.30, atol=1e-6)
+    xmax = res.record["grid"]["bounds"][2]
+    assert xmax <= x0 + 20 + BARE.margin + 10 + 1      # data edge + margin, whole metres
