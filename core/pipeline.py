@@ -250,6 +250,9 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
         prog.step(0.0, "Reading headers")
         info1 = reading.inspect_cloud(epoch1, crs_override=crs)
         info2 = reading.inspect_cloud(epoch2, crs_override=crs)
+        for i, info in ((1, info1), (2, info2)):
+            if info.point_count == 0:
+                raise EmptyDataError(f"epoch {i} ({info.path}) holds no points")
         epochs = reading.reconcile_crs(info1, info2)
         work_crs = epochs.crs
         reg = read_region(region, work_crs, region_crs)

@@ -55,7 +55,9 @@ def _bad_cases(tmp_path, bare_pair, far_epoch):
         "lazrs panic": ([shared("format_edge_cases/pdal/simple-laszip-compressor-version-1.2r0.laz"),
                          good, "--region", region], ""),
         "zero points": ([shared("format_edge_cases/pdal/no-points.las"), good, "--region", region],
-                        ""),
+                        "holds no points"),
+        "zero points, LAZ": ([good, shared("format_edge_cases/lazperf/no-points-1.3.laz"),
+                              "--region", region], "epoch 2"),
         "no overlap": ([good, far_epoch, "--region", region], "overlap"),
         "region outside data": ([good, bare_pair["epoch2"], "--region",
                                  "POLYGON ((0 0, 50 0, 50 50, 0 50, 0 0))"], "outside"),
@@ -72,6 +74,7 @@ def _bad_cases(tmp_path, bare_pair, far_epoch):
 
 
 CASES = ["missing file", "not a LAS file", "truncated", "lazrs panic", "zero points",
+         "zero points, LAZ",
          "no overlap", "region outside data", "conflicting CRSs", "empty polygon",
          "invalid polygon text", "ulim zero", "ulim negative"]
 
