@@ -1,18 +1,29 @@
 """Synthetic two-epoch scenes: farmland over a mining basin, as UAV clouds.
 
-A scene is gently sloped terrain with microrelief; epoch 2 is lowered by a
-mining basin with a Knothe-type influence profile. Photogrammetric points lie
-on the ground on bare soil and on the canopy in crop fields, except where the
-ground shows through, and there are holes where image matching failed. The
-true ground and true displacement of every node are known.
+A scene is gently sloped terrain with low-frequency relief and microrelief,
+cut into long field strips as in Polish farmland. Each strip carries, per
+epoch, a land cover: bare soil (with furrows that change between epochs),
+stubble, meadow grass, cereals (with tramlines), rapeseed or maize; lodged
+patches lower the canopy in places. Hedges run along some strip boundaries
+and a few trees stand in the scene. Epoch 2 is lowered by a mining basin
+with Knothe's influence profile, and both epochs carry a small georeferencing
+offset.
 
-Everything is vectorised and deterministic for a seed.
+A photogrammetric cloud shows the top of what is there: on bare soil the
+ground with 2–3 cm noise, in crops mostly the upper canopy, with noise that
+grows with height, and the ground only where it can be seen. Image matching
+fails in holes, more often in tall crops.
+
+Everything is vectorised over points and deterministic for a seed. The true
+ground of each epoch, the true displacement and the node truth are exact
+functions, so targets for training and references for evaluation come
+without interpolation.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +31,37 @@ from pyproj import CRS
 
 from core.errors import OutputError, ParameterError
 
+#: Land covers: canopy height range (m), share of points reaching the ground,
+#: whether the field has tramlines, and how much more often matching fails.
+COVERS = {
+    "bare": dict(height=(0.0, 0.0), ground=1.0, tramlines=False, holes=1.0),
+    "stubble": dict(height=(0.05, 0.20), ground=0.45, tramlines=False, holes=1.0),
+    "grass": dict(height=(0.20, 0.60), ground=0.12, tramlines=False, holes=1.5),
+    "cereal": dict(height=(0.60, 1.20), ground=0.05, tramlines=True, holes=2.0),
+    "rapeseed": dict(height=(1.00, 1.60), ground=0.04, tramlines=True, holes=2.5),
+    "maize": dict(height=(2.00, 3.00), ground=0.06, tramlines=False, holes=4.0),
+}
+COVER_NAMES = tuple(COVERS)
+
+#: Cover of a strip in spring (epoch 1) and in summer or autumn (epoch 2):
+#: rows are spring covers, weights over the later covers in COVER_NAMES order.
+_SEASON = {
+    "bare": (3, 0, 1, 2, 1, 3),
+    "stubble": (3, 2, 1, 1, 0, 1),
+    "grass": (1, 0, 6, 0, 0, 0),
+    "cereal": (2, 5, 0, 2, 0, 0),
+    "rapeseed": (2, 4, 0, 0, 2, 0),
+    "maize": (3, 3, 0, 0, 0, 2),
+}
+#: Spring covers' weights, in COVER_NAMES order.
+_SPRING = (4, 1, 3, 3, 2, 1)
+#: Cell of the rasters that hold holes and lodged patches (m).
+_MASK_RES = 0.05
+
 
 @dataclass(frozen=True)
 class SceneSpec:
-    """Parameters of a synthetic scene.
+    """Parameters of a synthetic scene; everything else is drawn from ``seed``.
 
     Attributes
     ----------
@@ -41,24 +79,33 @@ class SceneSpec:
         Mean points per m² per epoch.
     base_elevation : float
         Terrain elevation at the origin (m).
-    slope : (float, float)
-        Terrain gradient in x and y (m/m).
+    max_slope : float
+        Largest regional terrain gradient drawn (m/m).
+    relief : float
+        Amplitude of the low-frequency undulation (m).
     microrelief : float
-        Amplitude of short-wave terrain undulation (m).
+        Amplitude of furrows and clods on bare soil (m).
     basin_depth : float
-        Maximum subsidence of epoch 2 (m, positive down).
+        Maximum subsidence of epoch 2 (m, positive down); 0 for a stable area.
     basin_radius : float
-        Radius of main influence of the basin (m).
+        Radius of main influence ``R`` of the basin (m).
+    basin_centre : (float, float) or None
+        Basin centre; ``None`` draws one within ``R`` of the region centre.
     noise : float
-        Standard deviation of point noise on bare ground (m).
-    crop_fraction : float
-        Share of the area under crop (a band of fields through the scene).
-    crop_height : (float, float)
-        Canopy height in epoch 1 and epoch 2 (m).
-    ground_visible : float
-        Probability that a point in a crop field reaches the ground.
+        Standard deviation of point noise on bare soil (m).
+    vegetation : float
+        Probability that a strip is cropped rather than bare in each epoch's
+        draw; 0 gives a bare scene, 1 leaves no bare strip.
     hole_fraction : float
-        Share of the area without points (matching failures).
+        Share of bare area where matching fails; crops multiply it.
+    trees_per_ha : float
+        Trees in the scene per hectare.
+    hedges : bool
+        Whether hedges run along some strip boundaries.
+    epoch_offset : float
+        Standard deviation of each epoch's vertical georeferencing offset (m).
+    covers : tuple of str, optional
+        Force the covers of epoch 1 and 2 for every strip (for tests).
     """
 
     seed: int = 0
@@ -68,28 +115,67 @@ class SceneSpec:
     crs: str = "EPSG:2180"
     density: float = 800.0
     base_elevation: float = 250.0
-    slope: tuple[float, float] = (0.010, -0.006)
-    microrelief: float = 0.03
+    max_slope: float = 0.04
+    relief: float = 0.5
+    microrelief: float = 0.04
     basin_depth: float = 0.8
-    basin_radius: float = 30.0
+    basin_radius: float = 60.0
+    basin_centre: tuple[float, float] | None = None
     noise: float = 0.02
-    crop_fraction: float = 0.4
-    crop_height: tuple[float, float] = (0.10, 0.60)
-    ground_visible: float = 0.15
-    hole_fraction: float = 0.03
+    vegetation: float = 0.6
+    hole_fraction: float = 0.02
+    trees_per_ha: float = 4.0
+    hedges: bool = True
+    epoch_offset: float = 0.01
+    covers: tuple[str, str] | None = field(default=None)
 
     def __post_init__(self) -> None:
         for name in ("size", "density", "basin_radius"):
             if not getattr(self, name) > 0:
                 raise ParameterError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("crop_fraction", "ground_visible", "hole_fraction"):
+        for name in ("vegetation", "hole_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ParameterError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if self.covers is not None and not set(self.covers) <= set(COVERS):
+            raise ParameterError(
+                f"covers must name two of {', '.join(COVER_NAMES)}, got {self.covers!r}")
+
+    @classmethod
+    def random(cls, seed: int, size: float = 40.0, margin: float = 6.0, **fixed) -> SceneSpec:
+        """A scene with every free parameter drawn from realistic ranges.
+
+        Densities span sparse to dense UAV blocks (300-2500 points/m²), slopes up
+        to 8 %, basins from none to 2 m deep; ``fixed`` overrides any field.
+        """
+        rng = np.random.default_rng([seed, 99])
+        drawn = dict(
+            density=float(np.exp(rng.uniform(np.log(300), np.log(2500)))),
+            base_elevation=float(rng.uniform(150, 450)),
+            max_slope=float(rng.uniform(0.0, 0.08)),
+            relief=float(rng.uniform(0.0, 1.5)),
+            microrelief=float(rng.uniform(0.01, 0.08)),
+            basin_depth=float(rng.choice([0.0, rng.uniform(0.1, 2.0)], p=[0.3, 0.7])),
+            basin_radius=float(rng.uniform(40, 200)),
+            noise=float(rng.uniform(0.015, 0.035)),
+            vegetation=float(rng.uniform(0.3, 0.95)),
+            hole_fraction=float(rng.uniform(0.0, 0.05)),
+            trees_per_ha=float(rng.uniform(0, 8)),
+            hedges=bool(rng.random() < 0.5),
+            epoch_offset=float(rng.uniform(0.0, 0.02)),
+        )
+        return cls(seed=seed, size=size, margin=margin, **{**drawn, **fixed})
 
     @property
     def centre(self) -> tuple[float, float]:
-        """Centre of the region, where the basin is deepest."""
+        """Centre of the region."""
         return (self.origin[0] + self.size / 2, self.origin[1] + self.size / 2)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """Extent of the data: the region plus the margin."""
+        x0, y0 = self.origin
+        return (x0 - self.margin, y0 - self.margin,
+                x0 + self.size + self.margin, y0 + self.size + self.margin)
 
     @property
     def region_wkt(self) -> str:
@@ -99,59 +185,232 @@ class SceneSpec:
         return f"POLYGON (({x0} {y0}, {x1} {y0}, {x1} {y1}, {x0} {y1}, {x0} {y0}))"
 
 
-def ground(spec: SceneSpec, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """True epoch-1 ground elevation at ``(x, y)``."""
-    dx, dy = x - spec.origin[0], y - spec.origin[1]
-    relief = spec.microrelief * (np.sin(dx / 3.1) * np.cos(dy / 4.3) + 0.5 * np.sin(dx / 0.9 + dy / 1.7))
-    return spec.base_elevation + spec.slope[0] * dx + spec.slope[1] * dy + relief
+class Scene:
+    """The drawn layout of a scene: terrain, strips, covers, trees, basin.
 
-
-def subsidence(spec: SceneSpec, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """True vertical displacement (negative down) of epoch 2 at ``(x, y)``.
-
-    Knothe's influence function for a point-like extraction:
-    ``w(r) = -W exp(-π r² / R²)``.
+    Parameters
+    ----------
+    spec : SceneSpec
     """
-    cx, cy = spec.centre
-    r2 = (x - cx) ** 2 + (y - cy) ** 2
-    return -spec.basin_depth * np.exp(-np.pi * r2 / spec.basin_radius ** 2)
+
+    def __init__(self, spec: SceneSpec) -> None:
+        self.spec = spec
+        rng = np.random.default_rng([spec.seed, 0])
+        # Terrain: a plane plus a few long waves (wavelengths 40-200 m).
+        angle = rng.uniform(0, 2 * np.pi)
+        slope = rng.uniform(0, spec.max_slope)
+        self.gradient = (slope * np.cos(angle), slope * np.sin(angle))
+        self.waves = [(rng.uniform(40, 200), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi),
+                       rng.uniform(0.3, 1.0) * spec.relief / 3) for _ in range(3)]
+        # Strips: parallel fields across the scene, 8-45 m wide.
+        self.strip_angle = rng.uniform(0, np.pi)
+        extent = spec.size + 2 * spec.margin
+        reach = extent * np.sqrt(2) / 2 + 1
+        edges = [-reach]
+        while edges[-1] < reach:
+            edges.append(edges[-1] + rng.uniform(8, 45))
+        self.edges = np.array(edges)
+        n = len(edges) - 1
+        self.cover = np.zeros((2, n), dtype=np.int64)
+        for i in range(n):
+            first = self._draw_cover(rng, _SPRING)
+            second = self._draw_cover(rng, _SEASON[COVER_NAMES[first]])
+            self.cover[:, i] = (first, second)
+        # ``vegetation`` thins the crops: the strips that lose the draw stay bare.
+        self.cover[rng.random((2, n)) >= spec.vegetation] = 0
+        if spec.covers is not None:
+            self.cover[:] = np.array([COVER_NAMES.index(c) for c in spec.covers])[:, None]
+        lo = np.array([COVERS[c]["height"][0] for c in COVER_NAMES])
+        hi = np.array([COVERS[c]["height"][1] for c in COVER_NAMES])
+        self.height = lo[self.cover] + rng.random((2, n)) * (hi - lo)[self.cover]
+        # Furrows per strip and epoch: spacing, direction relative to the strip, phase.
+        self.furrow = np.stack([rng.uniform(0.25, 0.8, (2, n)), rng.uniform(-0.3, 0.3, (2, n)),
+                                rng.uniform(0, 2 * np.pi, (2, n)), rng.uniform(0.2, 1.0, (2, n))])
+        self.tram_phase = rng.uniform(0, 20, (2, n))
+        # Lodged patches (discs where the canopy lies flattened), per epoch.
+        x0, y0, x1, y1 = spec.bounds
+        n_lodge = rng.poisson(extent * extent / 400)
+        self.lodged = [np.column_stack([rng.uniform(x0, x1, n_lodge), rng.uniform(y0, y1, n_lodge),
+                                        rng.uniform(1, 4, n_lodge)]) for _ in range(2)]
+        # Trees: paraboloid crowns; hedges: bands along some strip edges.
+        n_trees = rng.poisson(spec.trees_per_ha * extent * extent / 1e4)
+        self.trees = np.column_stack([rng.uniform(x0, x1, n_trees), rng.uniform(y0, y1, n_trees),
+                                      rng.uniform(2, 5, n_trees), rng.uniform(6, 15, n_trees)])
+        self.hedge_edges = (self.edges[1:-1][rng.random(n - 1) < 0.25] if spec.hedges
+                            else np.zeros(0))
+        self.hedge_height = rng.uniform(2, 4, self.hedge_edges.size)
+        # Basin centre: given, or drawn near the region.
+        if spec.basin_centre is None:
+            r, a = rng.uniform(0, spec.basin_radius), rng.uniform(0, 2 * np.pi)
+            cx, cy = spec.centre
+            self.basin_centre = (cx + r * np.cos(a), cy + r * np.sin(a))
+        else:
+            self.basin_centre = spec.basin_centre
+        self.offset = rng.normal(0, spec.epoch_offset, 2)
+
+    @staticmethod
+    def _draw_cover(rng: np.random.Generator, weights) -> int:
+        w = np.asarray(weights, dtype=float)
+        return int(rng.choice(len(w), p=w / w.sum()))
+
+    def _strip(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Strip index and across-strip coordinate of each point."""
+        cx, cy = self.spec.centre
+        across = (x - cx) * np.cos(self.strip_angle) + (y - cy) * np.sin(self.strip_angle)
+        idx = np.clip(np.searchsorted(self.edges, across) - 1, 0, self.edges.size - 2)
+        return idx, across
+
+    def terrain(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Smooth terrain shared by both epochs (no furrows, no basin)."""
+        s = self.spec
+        dx, dy = x - s.origin[0], y - s.origin[1]
+        z = s.base_elevation + self.gradient[0] * dx + self.gradient[1] * dy
+        for wavelength, direction, phase, amp in self.waves:
+            along = dx * np.cos(direction) + dy * np.sin(direction)
+            z = z + amp * np.sin(2 * np.pi * along / wavelength + phase)
+        return z
+
+    def subsidence(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """True vertical displacement of epoch 2 (negative down): Knothe's profile.
+
+        ``w(r) = -W exp(-π r² / R²)`` for an extraction centred at the basin centre.
+        """
+        cx, cy = self.basin_centre
+        r2 = (np.asarray(x) - cx) ** 2 + (np.asarray(y) - cy) ** 2
+        return -self.spec.basin_depth * np.exp(-np.pi * r2 / self.spec.basin_radius ** 2)
+
+    def ground(self, x: np.ndarray, y: np.ndarray, epoch: int) -> np.ndarray:
+        """True ground of ``epoch``: terrain, furrows on tilled strips, basin, offset."""
+        _check_epoch(epoch)
+        strip, across = self._strip(x, y)
+        e = epoch - 1
+        spacing, skew, phase, amp = (self.furrow[k][e][strip] for k in range(4))
+        along = across + skew * ((x - self.spec.centre[0]) * -np.sin(self.strip_angle)
+                                 + (y - self.spec.centre[1]) * np.cos(self.strip_angle))
+        # Furrows are sharpest on tilled bare soil, softened under crops.
+        tilled = np.where(self.cover[e][strip] == 0, 1.0, 0.4)
+        z = self.terrain(x, y) + self.spec.microrelief * amp * tilled * np.sin(
+            2 * np.pi * along / spacing + phase)
+        if epoch == 2:
+            z = z + self.subsidence(x, y)
+        return z + self.offset[e]
+
+    def surface(self, x: np.ndarray, y: np.ndarray, epoch: int,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Height above ground of what the camera sees at each point, and its noise σ."""
+        e = epoch - 1
+        strip, across = self._strip(x, y)
+        cover = self.cover[e][strip]
+        props = [COVERS[c] for c in COVER_NAMES]
+        ground_share = np.array([p["ground"] for p in props])[cover]
+        tram = np.array([p["tramlines"] for p in props])[cover]
+        # Tramlines: two 0.5 m wheel tracks 1.8 m apart, every 20 m.
+        pos = np.mod(across - self.tram_phase[e][strip], 20.0)
+        in_track = tram & ((np.abs(pos - 0.6) < 0.25) | (np.abs(pos - 2.4) < 0.25))
+        ground_share = np.where(in_track, 0.85, ground_share)
+        height = self.height[e][strip] * (1 + 0.15 * np.sin(x / 2.3 + y / 3.1)
+                                          * np.cos(x / 1.3 - y / 1.9))
+        lodge = self.lodged[e]
+        flat = self._in_discs(x, y, lodge[:, 0], lodge[:, 1], lodge[:, 2])
+        height = np.where(flat, 0.3 * height, height)
+        on_canopy = rng.random(x.size) >= ground_share
+        # The camera sees mostly the top of the canopy, sometimes deeper into it.
+        depth = rng.beta(1.2, 4.0, x.size)
+        above = np.where(on_canopy, height * (1 - depth), 0.0)
+        above = np.maximum(above, self._woody(x, y, epoch, rng))
+        sigma = self.spec.noise + 0.05 * above
+        return above, sigma
+
+    def _woody(self, x: np.ndarray, y: np.ndarray, epoch: int,
+               rng: np.random.Generator) -> np.ndarray:
+        """Height of tree crowns and hedges seen at each point (0 elsewhere)."""
+        top = np.zeros(x.size)
+        for cx, cy, r, h in self.trees:
+            d2 = ((x - cx) ** 2 + (y - cy) ** 2) / (r * r)
+            top = np.where(d2 < 1, np.maximum(top, h * (1 - 0.6 * d2)), top)
+        if self.hedge_edges.size:
+            _, across = self._strip(x, y)
+            for edge, h in zip(self.hedge_edges, self.hedge_height):
+                band = np.abs(across - edge) < 1.0
+                top = np.where(band, np.maximum(top, h * (1 - 0.3 * np.abs(across - edge))), top)
+        # Some points fall through the crown to the ground or branches.
+        through = rng.random(x.size) < 0.15
+        return np.where(through, top * rng.random(x.size), top)
+
+    def holes(self, x: np.ndarray, y: np.ndarray, epoch: int) -> np.ndarray:
+        """Mask of points lost to failed image matching in ``epoch``."""
+        s = self.spec
+        rng = np.random.default_rng([s.seed, 3, epoch])
+        x0, y0, x1, y1 = s.bounds
+        area = (x1 - x0) * (y1 - y0)
+        mean_r = 1.2
+        # Draw for the worst cover (maize, 4x) and keep each hole by its cover's rate.
+        worst = max(c["holes"] for c in COVERS.values())
+        # E[r²] of the gamma(2, mean_r / 2) radii is 1.5 mean_r².
+        n = rng.poisson(s.hole_fraction * area / (np.pi * 1.5 * mean_r ** 2) * worst)
+        hx, hy = rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)
+        hr = rng.gamma(2.0, mean_r / 2, n)
+        strip, _ = self._strip(hx, hy)
+        rate = np.array([COVERS[c]["holes"] for c in COVER_NAMES])[self.cover[epoch - 1][strip]]
+        # Crops that fail matching more often keep more of the drawn holes.
+        keep = rng.random(n) < rate / worst
+        return self._in_discs(x, y, hx[keep], hy[keep], hr[keep])
+
+    def _in_discs(self, x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray,
+                  r: np.ndarray) -> np.ndarray:
+        """Whether each point lies in any of the discs, via a 5 cm mask raster.
+
+        Discs are burnt into the raster one small window at a time, so the cost
+        grows with the discs' area and the point count, not with their product.
+        """
+        res = _MASK_RES
+        x0, y0, x1, y1 = self.spec.bounds
+        ncols, nrows = int(np.ceil((x1 - x0) / res)), int(np.ceil((y1 - y0) / res))
+        mask = np.zeros((nrows, ncols), dtype=bool)
+        for px, py, pr in zip(cx, cy, r):   # one small window per disc
+            c0, c1 = max(int((px - pr - x0) / res), 0), min(int((px + pr - x0) / res) + 1, ncols)
+            r0, r1 = max(int((py - pr - y0) / res), 0), min(int((py + pr - y0) / res) + 1, nrows)
+            if c0 >= c1 or r0 >= r1:
+                continue
+            gx = x0 + (np.arange(c0, c1) + 0.5) * res - px
+            gy = y0 + (np.arange(r0, r1) + 0.5) * res - py
+            mask[r0:r1, c0:c1] |= gy[:, None] ** 2 + gx[None, :] ** 2 < pr * pr
+        col = np.clip(((x - x0) / res).astype(np.int64), 0, ncols - 1)
+        row = np.clip(((y - y0) / res).astype(np.int64), 0, nrows - 1)
+        return mask[row, col]
+
+    def points(self, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points ``(x, y, z)`` of ``epoch``."""
+        _check_epoch(epoch)
+        s = self.spec
+        rng = np.random.default_rng([s.seed, 1, epoch])
+        x0, y0, x1, y1 = s.bounds
+        n = rng.poisson(s.density * (x1 - x0) * (y1 - y0))
+        x, y = rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)
+        keep = ~self.holes(x, y, epoch)
+        x, y = x[keep], y[keep]
+        above, sigma = self.surface(x, y, epoch, rng)
+        z = self.ground(x, y, epoch) + above + rng.normal(0.0, 1.0, x.size) * sigma
+        return x, y, z
+
+    def node_truth(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """True displacement at nodes: the basin's, without microrelief or offsets."""
+        return self.subsidence(x, y)
 
 
-def _in_crop(spec: SceneSpec, x: np.ndarray) -> np.ndarray:
-    """Crop fields: a band across the scene covering ``crop_fraction`` of its width."""
-    width = spec.size + 2 * spec.margin
-    start = spec.origin[0] - spec.margin + 0.5 * (1 - spec.crop_fraction) * width
-    return (x >= start) & (x < start + spec.crop_fraction * width)
+def _check_epoch(epoch: int) -> None:
+    if epoch not in (1, 2):
+        raise ParameterError(f"epoch must be 1 or 2, got {epoch!r}")
 
 
 def epoch_points(spec: SceneSpec, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points ``(x, y, z)`` of epoch 1 or 2."""
-    if epoch not in (1, 2):
-        raise ParameterError(f"epoch must be 1 or 2, got {epoch!r}")
-    rng = np.random.default_rng([spec.seed, epoch])
-    side = spec.size + 2 * spec.margin
-    n = rng.poisson(spec.density * side * side)
-    x = spec.origin[0] - spec.margin + rng.random(n) * side
-    y = spec.origin[1] - spec.margin + rng.random(n) * side
-    # Holes are discs at random places; a different set in each epoch.
-    n_holes = max(1, int(spec.hole_fraction * side * side / (np.pi * 1.5 ** 2)))
-    hx = spec.origin[0] - spec.margin + rng.random(n_holes) * side
-    hy = spec.origin[1] - spec.margin + rng.random(n_holes) * side
-    keep = np.ones(n, dtype=bool)
-    for cx, cy in zip(hx, hy):  # a few dozen discs: the loop is over holes, not points
-        keep &= (x - cx) ** 2 + (y - cy) ** 2 > 1.5 ** 2
-    x, y = x[keep], y[keep]
-    z = ground(spec, x, y)
-    if epoch == 2:
-        z = z + subsidence(spec, x, y)
-    crop = _in_crop(spec, x)
-    height = spec.crop_height[epoch - 1]
-    on_canopy = crop & (rng.random(x.size) >= spec.ground_visible)
-    canopy = height * (0.7 + 0.3 * rng.random(x.size))
-    z = z + np.where(on_canopy, canopy, 0.0)
-    sigma = spec.noise + np.where(on_canopy, 0.1 * height, 0.0)
-    z = z + rng.normal(0.0, 1.0, x.size) * sigma
-    return x, y, z
+    """Points ``(x, y, z)`` of epoch 1 or 2 of the scene ``spec``."""
+    return Scene(spec).points(epoch)
+
+
+def subsidence(spec: SceneSpec, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """True displacement of the scene ``spec`` at ``(x, y)``."""
+    return Scene(spec).subsidence(x, y)
 
 
 def write_las(path: Path, x: np.ndarray, y: np.ndarray, z: np.ndarray, crs: str | CRS | None,
@@ -175,18 +434,19 @@ def write_scene(folder: Path, spec: SceneSpec, compress: bool = True) -> dict[st
     """Write both epochs, the region and the truth of ``spec`` into ``folder``.
 
     Returns the paths under the keys ``epoch1``, ``epoch2``, ``region`` and
-    ``truth`` (a JSON with the spec, for evaluation).
+    ``truth`` (a JSON with the spec and the basin, for evaluation).
     """
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"{folder}: cannot create scene folder ({exc.strerror})") from None
+    scene = Scene(spec)
     ext = "laz" if compress else "las"
     paths = {"epoch1": folder / f"epoch1.{ext}", "epoch2": folder / f"epoch2.{ext}",
              "region": folder / "region.geojson", "truth": folder / "truth.json"}
     for epoch in (1, 2):
-        write_las(paths[f"epoch{epoch}"], *epoch_points(spec, epoch), spec.crs)
+        write_las(paths[f"epoch{epoch}"], *scene.points(epoch), spec.crs)
     x0, y0 = spec.origin
     ring = [[x0, y0], [x0 + spec.size, y0], [x0 + spec.size, y0 + spec.size],
             [x0, y0 + spec.size], [x0, y0]]
@@ -196,5 +456,7 @@ def write_scene(folder: Path, spec: SceneSpec, compress: bool = True) -> dict[st
               "features": [{"type": "Feature", "properties": {"name": "synthetic region"},
                             "geometry": {"type": "Polygon", "coordinates": [ring]}}]}
     paths["region"].write_text(json.dumps(region), encoding="utf-8")
-    paths["truth"].write_text(json.dumps({"spec": asdict(spec)}, indent=2), encoding="utf-8")
+    truth = {"spec": asdict(spec), "basin_centre": list(scene.basin_centre),
+             "covers": [[COVER_NAMES[c] for c in row] for row in scene.cover]}
+    paths["truth"].write_text(json.dumps(truth, indent=2), encoding="utf-8")
     return paths

@@ -10,8 +10,8 @@ from core.synthetic import SceneSpec, epoch_points, write_las
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 #: Bare ground, no holes, 20 m region: every node is determinable.
-BARE = SceneSpec(seed=11, size=20.0, margin=11.0, density=700.0, crop_fraction=0.0,
-                 hole_fraction=0.0, basin_depth=0.0)
+BARE = SceneSpec(seed=11, size=20.0, margin=11.0, density=700.0, vegetation=0.0,
+                 hole_fraction=0.0, basin_depth=0.0, trees_per_ha=0.0, hedges=False)
 
 
 def shared(relative: str) -> Path:

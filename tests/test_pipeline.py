@@ -73,8 +73,9 @@ def test_cancel_stops_the_run(bare_pair):
 
 def test_basin_is_measured_on_bare_ground_with_none(tmp_path):
     """A 0.8 m Knothe basin on bare ground is recovered to a few centimetres."""
-    spec = SceneSpec(seed=5, size=30.0, margin=11.0, density=700.0, crop_fraction=0.0,
-                     hole_fraction=0.0)
+    spec = SceneSpec(seed=5, size=30.0, margin=11.0, density=700.0, vegetation=0.0,
+                     hole_fraction=0.0, trees_per_ha=0.0, hedges=False, basin_radius=30.0,
+                     basin_centre=(566_015.0, 244_015.0))
     paths = write_scene(tmp_path, spec, compress=False)
     d = run(paths["epoch1"], paths["epoch2"], paths["region"],
             PipelineConfig(method="none")).displacement
