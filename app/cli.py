@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("-q", "--quiet", action="store_true", help="print only errors")
     run.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
     run.set_defaults(func=cmd_run)
+
+    from app import train_cmd
+
+    train_cmd.add_parser(sub)
     return parser
 
 
