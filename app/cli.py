@@ -95,8 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
     run.set_defaults(func=cmd_run)
 
-    from app import train_cmd
+    from app import evaluate_cmd, train_cmd
 
+    evaluate_cmd.add_parser(sub)
     train_cmd.add_parser(sub)
     return parser
 
