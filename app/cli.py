@@ -95,8 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
     run.set_defaults(func=cmd_run)
 
-    from app import evaluate_cmd, train_cmd
+    from app import demo_cmd, evaluate_cmd, train_cmd
 
+    demo_cmd.add_parser(sub)
     evaluate_cmd.add_parser(sub)
     train_cmd.add_parser(sub)
     return parser

@@ -4,7 +4,9 @@ A scene is gently sloped terrain with low-frequency relief and microrelief,
 cut into long field strips as in Polish farmland. Each strip carries, per
 epoch, a land cover: bare soil (with furrows that change between epochs),
 stubble, meadow grass, cereals (with tramlines), rapeseed or maize; lodged
-patches lower the canopy in places. Hedges run along some strip boundaries
+patches lower the canopy in places. As in the paper's datasets, one epoch is
+a low-vegetation survey (young crops, short grass) and the other a vegetated
+one, usually the second. Hedges run along some strip boundaries
 and a few trees stand in the scene. Epoch 2 is lowered by a mining basin
 with Knothe's influence profile, and both epochs carry a small georeferencing
 offset.
@@ -43,18 +45,23 @@ COVERS = {
 }
 COVER_NAMES = tuple(COVERS)
 
-#: Cover of a strip in spring (epoch 1) and in summer or autumn (epoch 2):
-#: rows are spring covers, weights over the later covers in COVER_NAMES order.
-_SEASON = {
-    "bare": (3, 0, 1, 2, 1, 3),
+#: Covers of the low-vegetation survey (late autumn to early spring), as weights
+#: in COVER_NAMES order: the paper pairs such a survey with a vegetated one.
+_EARLY = (5, 2, 3, 2, 1, 0)
+#: Cover of a strip in the vegetated survey given its early cover (weights in
+#: COVER_NAMES order): crops grow or are harvested, bare soil is sown.
+_LATER = {
+    "bare": (3, 0, 0, 2, 1, 2),
     "stubble": (3, 2, 1, 1, 0, 1),
-    "grass": (1, 0, 6, 0, 0, 0),
-    "cereal": (2, 5, 0, 2, 0, 0),
-    "rapeseed": (2, 4, 0, 0, 2, 0),
-    "maize": (3, 3, 0, 0, 0, 2),
+    "grass": (1, 1, 6, 0, 0, 0),
+    "cereal": (1, 2, 0, 5, 0, 0),
+    "rapeseed": (1, 2, 0, 0, 4, 0),
+    "maize": (2, 1, 0, 0, 0, 1),
 }
-#: Spring covers' weights, in COVER_NAMES order.
-_SPRING = (4, 1, 3, 3, 2, 1)
+#: Share of a crop's full height reached in the early and in the vegetated survey.
+_GROWTH = ((0.10, 0.35), (0.50, 1.00))
+#: Probability that the vegetated survey is the first epoch, not the second.
+_VEGETATED_FIRST = 0.3
 #: Cell of the rasters that hold holes and lodged patches (m).
 _MASK_RES = 0.05
 
@@ -213,16 +220,21 @@ class Scene:
         n = len(edges) - 1
         self.cover = np.zeros((2, n), dtype=np.int64)
         for i in range(n):
-            first = self._draw_cover(rng, _SPRING)
-            second = self._draw_cover(rng, _SEASON[COVER_NAMES[first]])
-            self.cover[:, i] = (first, second)
+            early = self._draw_cover(rng, _EARLY)
+            self.cover[:, i] = (early, self._draw_cover(rng, _LATER[COVER_NAMES[early]]))
+        growth = np.stack([rng.uniform(*_GROWTH[0], n), rng.uniform(*_GROWTH[1], n)])
+        if rng.random() < _VEGETATED_FIRST:
+            self.cover, growth = self.cover[::-1].copy(), growth[::-1].copy()
         # ``vegetation`` thins the crops: the strips that lose the draw stay bare.
         self.cover[rng.random((2, n)) >= spec.vegetation] = 0
         if spec.covers is not None:
             self.cover[:] = np.array([COVER_NAMES.index(c) for c in spec.covers])[:, None]
         lo = np.array([COVERS[c]["height"][0] for c in COVER_NAMES])
         hi = np.array([COVERS[c]["height"][1] for c in COVER_NAMES])
-        self.height = lo[self.cover] + rng.random((2, n)) * (hi - lo)[self.cover]
+        # Stubble is cut to its height; everything else grows with the season.
+        grows = self.cover != COVER_NAMES.index("stubble")
+        self.height = (lo[self.cover] + rng.random((2, n)) * (hi - lo)[self.cover]) \
+            * np.where(grows, growth, 1.0)
         # Furrows per strip and epoch: spacing, direction relative to the strip, phase.
         self.furrow = np.stack([rng.uniform(0.25, 0.8, (2, n)), rng.uniform(-0.3, 0.3, (2, n)),
                                 rng.uniform(0, 2 * np.pi, (2, n)), rng.uniform(0.2, 1.0, (2, n))])
