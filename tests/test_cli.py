@@ -110,3 +110,17 @@ def test_demo_runs(tmp_path, capsys):
     assert len(rows) == 26                       # header + the 5 x 5 nodes of the 40 m square
     dz = np.array([float(r.split(",")[5]) for r in rows[1:] if r.split(",")[5]])
     assert dz.min() < -0.3                        # the basin shows
+
+
+def test_demo_command_ranks_the_variants(tmp_path, capsys, zero_model):
+    rc = main(["demo", "--out", str(tmp_path / "d"), "--model", str(zero_model), "--size", "20",
+               "-q"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    lines = out.strip().splitlines()
+    assert lines[0].startswith("| Method and Parameters |") and len(lines) == 6
+    assert {"U-Net, ulim = 15 cm", "U-Net, ulim = 20 cm", "U-Net, ulim = 25 cm",
+            "w/o filtering"} == {line.split("|")[1].strip() for line in lines[2:]}
+    for name in ("none", "unet_15", "unet_20", "unet_25"):
+        assert (tmp_path / "d" / name / "displacement.csv").exists()
+    assert (tmp_path / "d" / "evaluation" / "table.md").exists()
