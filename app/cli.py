@@ -96,9 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
 
     from app import demo_cmd, evaluate_cmd, train_cmd
+    from app.gui import command as gui_cmd
 
     demo_cmd.add_parser(sub)
     evaluate_cmd.add_parser(sub)
+    gui_cmd.add_parser(sub)
     train_cmd.add_parser(sub)
     return parser
 

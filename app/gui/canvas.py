@@ -1,0 +1,417 @@
+"""The map: terrain, region polygon, node dots, legend, colour bar and scale bar.
+
+A pyqtgraph plot in the working CRS, north up with equal aspect. It knows
+nothing of the engine: the view model hands it arrays (a terrain raster, the
+polygon's vertices, a :class:`~app.gui.nodeview.NodeView`) and it reports the
+user's gestures as signals (cursor position, a polygon drawn or edited, a
+node hovered or clicked).
+
+Nodes are drawn as one scatter item per colour (a palette of error classes,
+or a continuous map cut into :data:`COLOUR_STEPS` steps) rather than one item
+with a brush per dot: pyqtgraph styles per-dot brushes in Python, which costs
+about 50 ms for 10 000 dots, while a per-colour item styles its dots at once
+(about 11 ms), fast enough for the ``ulim`` slider.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import QPointF, QRectF, Qt, QTimer, Signal
+from PySide6.QtGui import QColor, QImage, QKeyEvent
+
+from app.gui.nodeview import NodeView
+
+#: Steps of the continuous colour maps (odd, so zero displacement has its own step).
+COLOUR_STEPS = 17
+DISPLACEMENT_MAP = "CET-D1A"      # diverging blue-white-red
+UNCERTAINTY_MAP = "viridis"
+ELEVATION_MAP = "CET-L8"
+CLASS_NAMES = ("≤ 15 cm", "15–30 cm", "30–45 cm", "> 45 cm")
+#: The paper's Figure 5 colours of the error classes: green, yellow, orange, red.
+CLASS_COLOURS = ((0, 160, 0), (255, 215, 0), (255, 140, 0), (220, 0, 0))
+UNDETERMINED_COLOUR = (128, 128, 128)
+DOT_SIZE = 9
+#: How close (pixels) the cursor must be to a node to pick it.
+PICK_PIXELS = 8
+#: Live polygon edits are passed on at most this often (ms).
+EDIT_INTERVAL_MS = 40
+
+
+def configure_pyqtgraph() -> None:
+    """Global pyqtgraph options of the application: a light map, antialiased."""
+    pg.setConfigOptions(background="w", foreground="k", antialias=True)
+
+
+def nice_length(target: float) -> float:
+    """The largest 1, 2 or 5 × 10^k not above ``target`` (for the scale bar)."""
+    if not target > 0:
+        return 1.0
+    decade = 10.0 ** math.floor(math.log10(target))
+    return max(f * decade for f in (1.0, 2.0, 5.0) if f * decade <= target * (1 + 1e-9))
+
+
+class AutoScaleBar(pg.ScaleBar):
+    """A scale bar that keeps a round length of about a fifth of the view's width."""
+
+    def __init__(self) -> None:
+        super().__init__(size=10.0, width=6, brush="k", pen="k", suffix="m", offset=(-20, -30))
+        self.text.setColor("k")
+
+    def updateBar(self) -> None:  # noqa: N802 (pyqtgraph's name)
+        view = self.parentItem()
+        if view is None:
+            return
+        (x0, x1), _ = view.viewRange()
+        self.size = nice_length((x1 - x0) / 5)
+        self.text.setText(f"{self.size:g} m")
+        super().updateBar()
+
+
+def _brush(rgb, alpha: int = 255):
+    return pg.mkBrush(QColor(int(rgb[0]), int(rgb[1]), int(rgb[2]), alpha))
+
+
+class NodeLayer:
+    """Node dots as one scatter item per colour, plus hollow grey dots for undetermined nodes."""
+
+    def __init__(self, plot: pg.PlotItem) -> None:
+        self._plot = plot
+        self._items: list[pg.ScatterPlotItem] = []
+        self._hollow = pg.ScatterPlotItem(size=DOT_SIZE, pen=pg.mkPen(UNDETERMINED_COLOUR,
+                                                                      width=1.5),
+                                          brush=pg.mkBrush(None))
+        self._planned = pg.ScatterPlotItem(size=5, pen=pg.mkPen(30, 30, 30), symbol="+")
+        for item in (self._hollow, self._planned):
+            item.setZValue(10)
+            plot.addItem(item)
+        self.view: NodeView | None = None
+
+    def _palette_items(self, colours: list[tuple[int, int, int]]) -> list[pg.ScatterPlotItem]:
+        """One item per colour, reusing the existing ones."""
+        while len(self._items) < len(colours):
+            item = pg.ScatterPlotItem(size=DOT_SIZE, pen=pg.mkPen(40, 40, 40, 160))
+            item.setZValue(11)
+            self._plot.addItem(item)
+            self._items.append(item)
+        for item, rgb in zip(self._items, colours):
+            item.setBrush(_brush(rgb))
+        for item in self._items[len(colours):]:
+            item.clear()
+        return self._items[:len(colours)]
+
+    def show(self, view: NodeView | None, colours: list[tuple[int, int, int]] | None = None,
+             index: np.ndarray | None = None) -> None:
+        """Draw ``view``; filled dots take ``colours[index]``, the others are hollow."""
+        self.view = view
+        if view is None or view.mode == "planned":
+            for item in (*self._items, self._hollow):
+                item.clear()
+            if view is None:
+                self._planned.clear()
+            else:
+                self._planned.setData(x=view.x, y=view.y)
+            return
+        self._planned.clear()
+        items = self._palette_items(colours)
+        filled = view.determined
+        idx = np.where(filled, index, -1)
+        order = np.argsort(idx, kind="stable")
+        counts = np.bincount(idx[filled], minlength=len(colours))
+        start = int(np.count_nonzero(~filled))
+        for item, count in zip(items, counts):
+            sel = order[start:start + count]
+            item.setData(x=view.x[sel], y=view.y[sel])
+            start += count
+        self._hollow.setData(x=view.x[~filled], y=view.y[~filled])
+
+
+class MapCanvas(pg.PlotWidget):
+    """The map widget.
+
+    Signals
+    -------
+    cursorMoved(float, float)
+        Cursor position in the working CRS.
+    polygonDrawn(object)
+        A new polygon was drawn: list of ``(x, y)`` vertices.
+    polygonEdited(object)
+        The polygon's vertices changed (dragged, added, removed).
+    nodeHovered(int), nodeClicked(int)
+        Index of the node under the cursor (``-1`` for none).
+    drawingChanged(bool)
+        Drawing mode started or ended.
+    """
+
+    cursorMoved = Signal(float, float)
+    polygonDrawn = Signal(object)
+    polygonEdited = Signal(object)
+    nodeHovered = Signal(int)
+    nodeClicked = Signal(int)
+    drawingChanged = Signal(bool)
+
+    def __init__(self, parent=None) -> None:
+        super().__init__(parent)
+        plot = self.getPlotItem()
+        plot.setAspectLocked(True)        # equal aspect; pyqtgraph's y axis points up: north up
+        plot.showGrid(x=True, y=True, alpha=0.15)
+        for name, label in (("bottom", "Easting [m]"), ("left", "Northing [m]")):
+            axis = plot.getAxis(name)
+            axis.enableAutoSIPrefix(False)
+            axis.setLabel(label)
+        plot.hideButtons()
+        self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        self.setAcceptDrops(False)        # drops go to the main window
+        self.setToolTip("Scroll to zoom, drag to pan. Draw a region with the Draw tool; "
+                        "drag a vertex to move it, click an edge to add one, right-click a "
+                        "vertex to remove it.")
+
+        self._terrain = pg.ImageItem(axisOrder="row-major")
+        self._terrain.setZValue(-10)
+        plot.addItem(self._terrain)
+        self._outline = pg.PlotDataItem(pen=pg.mkPen(200, 0, 120, width=2))
+        self._outline.setZValue(5)
+        plot.addItem(self._outline)
+        self._roi: pg.PolyLineROI | None = None
+        self._draft = pg.PlotDataItem(pen=pg.mkPen(200, 0, 120, width=2, style=Qt.PenStyle.DashLine),
+                                      symbol="o", symbolSize=6, symbolBrush=(200, 0, 120))
+        self._draft.setZValue(20)
+        plot.addItem(self._draft)
+        self._drawing = False
+        self._draft_points: list[tuple[float, float]] = []
+
+        self.nodes = NodeLayer(plot)
+        self._legend = pg.LegendItem(offset=(10, 10), labelTextSize="9pt",
+                                     brush=pg.mkBrush(255, 255, 255, 220), pen="k")
+        self._legend.setParentItem(plot.vb)
+        self._legend.hide()
+        self._legend_samples = [pg.ScatterPlotItem(size=DOT_SIZE, brush=_brush(c),
+                                                   pen=pg.mkPen(40, 40, 40))
+                                for c in CLASS_COLOURS]
+        self._legend_samples.append(pg.ScatterPlotItem(
+            size=DOT_SIZE, brush=pg.mkBrush(None), pen=pg.mkPen(UNDETERMINED_COLOUR, width=1.5)))
+        self._colour_bar = pg.ColorBarItem(values=(-1, 1), colorMap=DISPLACEMENT_MAP,
+                                           interactive=False, width=14, colorMapMenu=False)
+        plot.layout.addItem(self._colour_bar, 2, 5)
+        self._colour_bar.hide()
+        self._colour_bar_map = DISPLACEMENT_MAP
+        self._scale_bar = AutoScaleBar()
+        self._scale_bar.setParentItem(plot.vb)
+        self._scale_bar.setZValue(30)
+
+        self._edit_timer = QTimer(self, singleShot=True, interval=EDIT_INTERVAL_MS)
+        self._edit_timer.timeout.connect(self._emit_edit)
+        self.scene().sigMouseMoved.connect(self._on_mouse_moved)
+        self.scene().sigMouseClicked.connect(self._on_mouse_clicked)
+
+    # ------------------------------------------------------------------ view
+
+    def zoom_to(self, bounds: tuple[float, float, float, float]) -> None:
+        """Show ``(xmin, ymin, xmax, ymax)`` with a small margin."""
+        xmin, ymin, xmax, ymax = bounds
+        self.getPlotItem().vb.setRange(xRange=(xmin, xmax), yRange=(ymin, ymax), padding=0.04)
+
+    def render_image(self) -> QImage:
+        """The map as it is shown, axes, legend and bars included."""
+        return self.grab().toImage()
+
+    # ------------------------------------------------------------------ terrain
+
+    def show_terrain(self, values: np.ndarray | None, bounds=None, kind: str = "hillshade") -> None:
+        """Draw a north-up raster (row 0 north) covering ``bounds``; ``None`` clears it."""
+        if values is None:
+            self._terrain.clear()
+            return
+        image = np.ascontiguousarray(values[::-1], dtype=np.float32)   # row 0 at the bottom
+        finite = image[np.isfinite(image)]
+        if kind == "hillshade":
+            levels, lut = (0.0, 1.0), pg.colormap.get("CET-L1").getLookupTable(nPts=256)
+        else:
+            lo, hi = (np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0))
+            levels = (float(lo), float(hi) if hi > lo else float(lo) + 1.0)
+            lut = pg.colormap.get(ELEVATION_MAP).getLookupTable(nPts=256)
+        self._terrain.setImage(image, levels=levels, lut=lut, autoLevels=False)
+        xmin, ymin, xmax, ymax = bounds
+        self._terrain.setRect(QRectF(xmin, ymin, xmax - xmin, ymax - ymin))
+
+    # ------------------------------------------------------------------ nodes
+
+    def show_nodes(self, view: NodeView | None) -> None:
+        """Draw the nodes and the matching legend or colour bar."""
+        if view is None or view.mode == "planned":
+            self.nodes.show(view)
+            self._legend.hide()
+            self._colour_bar.hide()
+            return
+        if view.mode == "error":
+            colours = [tuple(c) for c in CLASS_COLOURS]
+            self.nodes.show(view, colours, np.maximum(view.classes, 0))
+            self._show_legend(view)
+            self._colour_bar.hide()
+            return
+        name = UNCERTAINTY_MAP if view.mode == "uncertainty" else DISPLACEMENT_MAP
+        cmap = pg.colormap.get(name)
+        steps = cmap.getLookupTable(0.5 / COLOUR_STEPS, 1 - 0.5 / COLOUR_STEPS,
+                                    nPts=COLOUR_STEPS, alpha=False)
+        lo, hi = view.levels
+        with np.errstate(invalid="ignore"):
+            t = (view.values - lo) / (hi - lo)
+        index = np.clip(np.floor(np.nan_to_num(t) * COLOUR_STEPS), 0, COLOUR_STEPS - 1)
+        self.nodes.show(view, [tuple(c) for c in steps], index.astype(np.int64))
+        self._legend.hide()
+        if name != self._colour_bar_map:
+            self._colour_bar.setColorMap(cmap)
+            self._colour_bar_map = name
+        self._colour_bar.setLevels((lo * 100, hi * 100))
+        self._colour_bar.axis.setLabel(view.title)
+        self._colour_bar.show()
+
+    def _show_legend(self, view: NodeView) -> None:
+        labels = [f"{name}: {n}" for name, n in zip(CLASS_NAMES, view.class_counts)]
+        labels.append(f"undetermined: {view.n_undetermined}")
+        if len(self._legend.items) != len(labels):
+            self._legend.clear()
+            for sample, label in zip(self._legend_samples, labels):
+                self._legend.addItem(sample, label)
+        else:
+            for (_, label_item), text in zip(self._legend.items, labels):
+                label_item.setText(text)
+        self._legend.show()
+
+    def legend_texts(self) -> list[str]:
+        """The legend's entries as shown (empty when hidden)."""
+        if not self._legend.isVisible():
+            return []
+        return [label.text for _, label in self._legend.items]
+
+    # ------------------------------------------------------------------ region
+
+    def set_region(self, vertices: list[tuple[float, float]], rings: list[np.ndarray]) -> None:
+        """Show the region: editable handles for ``vertices``, else the ``rings`` outline."""
+        if vertices and self._roi is not None and self._same(self.roi_vertices(), vertices):
+            return      # the change came from this ROI; rebuilding it would end the drag
+        if self._roi is not None:
+            self.getPlotItem().removeItem(self._roi)
+            self._roi = None
+        if vertices:
+            self._outline.clear()
+            self._roi = pg.PolyLineROI(vertices, closed=True, movable=False,
+                                       pen=pg.mkPen(200, 0, 120, width=2))
+            self._roi.setZValue(15)
+            self._roi.sigRegionChanged.connect(lambda: self._edit_timer.start())
+            self._roi.sigRegionChangeFinished.connect(self._emit_edit)
+            self.getPlotItem().addItem(self._roi)
+        elif rings:
+            xs = np.concatenate([np.append(r[:, 0], np.nan) for r in rings])
+            ys = np.concatenate([np.append(r[:, 1], np.nan) for r in rings])
+            self._outline.setData(xs, ys, connect="finite")
+        else:
+            self._outline.clear()
+
+    @staticmethod
+    def _same(a, b) -> bool:
+        return len(a) == len(b) and np.allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
+
+    def roi_vertices(self) -> list[tuple[float, float]]:
+        """Vertices of the editable polygon in map coordinates."""
+        if self._roi is None:
+            return []
+        return [(p.x(), p.y()) for p in
+                (self._roi.mapToParent(h["item"].pos()) for h in self._roi.handles)]
+
+    def _emit_edit(self) -> None:
+        self._edit_timer.stop()
+        vertices = self.roi_vertices()
+        if len(vertices) >= 3:
+            self.polygonEdited.emit(vertices)
+
+    # ------------------------------------------------------------------ drawing
+
+    @property
+    def drawing(self) -> bool:
+        """Whether clicks add polygon vertices."""
+        return self._drawing
+
+    def start_drawing(self) -> None:
+        """Clicks add vertices from now on; a double-click closes the polygon, Esc cancels."""
+        self._drawing = True
+        self._draft_points = []
+        self._draft.clear()
+        self.setCursor(Qt.CursorShape.CrossCursor)
+        self.setFocus()
+        self.drawingChanged.emit(True)
+
+    def stop_drawing(self) -> None:
+        """Leave drawing mode without changing the region."""
+        self._drawing = False
+        self._draft_points = []
+        self._draft.clear()
+        self.unsetCursor()
+        self.drawingChanged.emit(False)
+
+    def add_draft_vertex(self, x: float, y: float) -> None:
+        """Add a vertex to the polygon being drawn."""
+        if self._draft_points and self._same([self._draft_points[-1]], [(x, y)]):
+            return
+        self._draft_points.append((x, y))
+        xs, ys = zip(*self._draft_points)
+        self._draft.setData(list(xs), list(ys))
+
+    def finish_drawing(self) -> None:
+        """Close the polygon being drawn and report it (needs three vertices)."""
+        points = list(self._draft_points)
+        self.stop_drawing()
+        if len(points) >= 3:
+            self.polygonDrawn.emit(points)
+
+    def keyPressEvent(self, event: QKeyEvent) -> None:  # noqa: N802 (Qt's name)
+        if self._drawing and event.key() == Qt.Key.Key_Escape:
+            self.stop_drawing()
+        elif self._drawing and event.key() in (Qt.Key.Key_Return, Qt.Key.Key_Enter):
+            self.finish_drawing()
+        elif self._drawing and event.key() == Qt.Key.Key_Backspace and self._draft_points:
+            self._draft_points.pop()
+            if self._draft_points:
+                xs, ys = zip(*self._draft_points)
+                self._draft.setData(list(xs), list(ys))
+            else:
+                self._draft.clear()
+        else:
+            super().keyPressEvent(event)
+
+    # ------------------------------------------------------------------ mouse
+
+    def _view_pos(self, scene_pos) -> QPointF:
+        return self.getPlotItem().vb.mapSceneToView(scene_pos)
+
+    def _on_mouse_moved(self, scene_pos) -> None:
+        if not self.getPlotItem().vb.sceneBoundingRect().contains(scene_pos):
+            return
+        p = self._view_pos(scene_pos)
+        self.cursorMoved.emit(p.x(), p.y())
+        self.nodeHovered.emit(self.node_at(p.x(), p.y()))
+
+    def _on_mouse_clicked(self, event) -> None:
+        if event.button() != Qt.MouseButton.LeftButton:
+            return
+        p = self._view_pos(event.scenePos())
+        if self._drawing:
+            if event.double():
+                self.finish_drawing()
+            else:
+                self.add_draft_vertex(p.x(), p.y())
+            event.accept()
+        else:
+            self.nodeClicked.emit(self.node_at(p.x(), p.y()))
+
+    def node_at(self, x: float, y: float) -> int:
+        """Index of the node within :data:`PICK_PIXELS` of ``(x, y)``, or ``-1``."""
+        view = self.nodes.view
+        if view is None or view.x.size == 0:
+            return -1
+        px, py = self.getPlotItem().vb.viewPixelSize()
+        d2 = ((view.x - x) / px) ** 2 + ((view.y - y) / py) ** 2
+        i = int(np.argmin(d2))
+        return i if d2[i] <= PICK_PIXELS ** 2 else -1

@@ -1,0 +1,137 @@
+"""Entry point of the desktop application (``subsidence-gui [PROJECT]``).
+
+Only this module configures logging handlers and the exception hook; it
+checks for a display before Qt can abort with its misleading message about
+``xcb-cursor0``, and it keeps torch and the engine's heavy steps off the
+start-up path (they load when a run first needs them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import logging.handlers
+import os
+import sys
+from pathlib import Path
+
+EXIT_NO_DISPLAY = 2
+LOG_NAME = "gui.log"
+
+
+def display_problem(environ=os.environ, platform: str = sys.platform) -> str | None:
+    """Why no window can open here, or ``None`` when one can (or we cannot tell)."""
+    if not platform.startswith("linux"):
+        return None
+    if environ.get("QT_QPA_PLATFORM") or environ.get("DISPLAY") or environ.get("WAYLAND_DISPLAY"):
+        return None
+    return ("subsidence-gui: no display: neither DISPLAY nor WAYLAND_DISPLAY is set. Start it "
+            "from a desktop session (or over ssh -X), or set QT_QPA_PLATFORM=offscreen to run "
+            "it without a screen.")
+
+
+def state_dir(environ=os.environ, platform: str = sys.platform) -> Path:
+    """Folder for the log file: ``SUBSIDENCE_STATE_DIR``, else the platform's user state folder."""
+    if environ.get("SUBSIDENCE_STATE_DIR"):
+        return Path(environ["SUBSIDENCE_STATE_DIR"])
+    home = Path.home()
+    if platform.startswith("win"):
+        return Path(environ.get("LOCALAPPDATA", home / "AppData" / "Local")) / "subsidence"
+    if platform == "darwin":
+        return home / "Library" / "Logs" / "subsidence"
+    return Path(environ.get("XDG_STATE_HOME", home / ".local" / "state")) / "subsidence"
+
+
+def configure_logging(verbose: bool = False) -> Path | None:
+    """Log to a rotating file in :func:`state_dir` and warnings to stderr.
+
+    Returns the log file's path, or ``None`` when the folder cannot be created
+    (the application then logs to stderr only).
+    """
+    root = logging.getLogger()
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    console = logging.StreamHandler()
+    console.setLevel(logging.INFO if verbose else logging.WARNING)
+    console.setFormatter(logging.Formatter("subsidence-gui: %(levelname)s: %(message)s"))
+    root.addHandler(console)
+    # laspy logs every LAZ backend it tries; the engine's own errors say what failed.
+    logging.getLogger("laspy").setLevel(logging.WARNING)
+    folder = state_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        handler = logging.handlers.RotatingFileHandler(folder / LOG_NAME, maxBytes=1_000_000,
+                                                       backupCount=3, encoding="utf-8")
+    except OSError as exc:
+        logging.getLogger(__name__).warning("cannot write a log file in %s (%s)", folder, exc)
+        return None
+    handler.setFormatter(logging.Formatter(
+        "%(asctime)s %(levelname)s %(threadName)s %(name)s: %(message)s"))
+    root.addHandler(handler)
+    return folder / LOG_NAME
+
+
+def make_application():
+    """The QApplication, with the names QSettings files are stored under."""
+    from PySide6.QtWidgets import QApplication
+
+    app = QApplication.instance() or QApplication([sys.argv[0] if sys.argv else "subsidence"])
+    app.setOrganizationName("subsidence")
+    app.setApplicationName("subsidence")
+    app.setApplicationDisplayName("Subsidence")
+    return app
+
+
+def create_window(log_path: Path | None):
+    """The main window with the crash reporter installed as the exception hook."""
+    from app.gui.dialogs import CrashReporter, install_excepthook
+    from app.gui.mainwindow import MainWindow
+
+    reporter = CrashReporter(log_path)
+    install_excepthook(reporter)
+    window = MainWindow(reporter=reporter)
+    reporter.setParent(window)
+    return window
+
+
+def run_gui(project: str | Path | None = None, verbose: bool = False) -> int:
+    """Open the window (and ``project``), run the event loop, return the exit status."""
+    problem = display_problem()
+    if problem:
+        print(problem, file=sys.stderr)
+        return EXIT_NO_DISPLAY
+    log_path = configure_logging(verbose)
+    app = make_application()
+    window = create_window(log_path)
+    window.show()
+    if project is not None:
+        from PySide6.QtCore import QTimer
+
+        # After the first paint, so the window is on screen while the project loads.
+        QTimer.singleShot(0, lambda: window.open_project(project))
+    return app.exec()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Arguments of ``subsidence-gui``."""
+    parser = argparse.ArgumentParser(prog="subsidence-gui",
+                                     description="The subsidence desktop application.")
+    add_arguments(parser)
+    return parser
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The GUI's arguments, shared with ``subsidence gui``."""
+    parser.add_argument("project", nargs="?", type=Path,
+                        help="a project file (.subsidence) to open")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="log engine messages to stderr too")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``subsidence-gui`` script."""
+    args = build_parser().parse_args(argv)
+    return run_gui(args.project, args.verbose)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

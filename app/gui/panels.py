@@ -1,0 +1,550 @@
+"""The side panels: data (epochs, terrain), run (region, grid, method, ulim) and statistics.
+
+Each panel reads the :class:`~app.gui.viewmodel.ViewModel` and calls its
+setters; requests that need a file dialog are signals for the main window.
+Panels resynchronise their controls from the view model on
+``settingsChanged`` with their own signals blocked, so a project load does not
+echo back as user edits.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import QSignalBlocker, Qt, QTimer, Signal
+from PySide6.QtGui import QPainter, QPen
+from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox,
+                               QHBoxLayout, QHeaderView, QLabel, QLineEdit, QProgressBar,
+                               QPushButton, QSizePolicy, QSlider, QSpinBox, QStyle,
+                               QStyleOptionSlider, QTableWidget, QTableWidgetItem, QToolButton,
+                               QVBoxLayout, QWidget)
+
+from app.gui.statistics import error_histogram, histogram
+from app.gui.viewmodel import REFERENCE_NONE, REFERENCE_ZERO, ViewModel
+
+#: ``ulim`` slider range and the paper's three values (cm).
+ULIM_RANGE_CM = (1, 100)
+ULIM_MARKS_CM = (15, 20, 25)
+#: Slider moves are applied at most once per event-loop pass, the latest value winning.
+ULIM_COALESCE_MS = 0
+
+
+def _compact(combo: QComboBox) -> QComboBox:
+    """A combo box whose width does not follow its longest entry."""
+    combo.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+    combo.setMinimumContentsLength(10)
+    return combo
+
+
+def _wrap(label: QLabel) -> QLabel:
+    label.setWordWrap(True)
+    label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+    return label
+
+
+def _cm(v: float, decimals: int = 1) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v * 100:.{decimals}f} cm"
+
+
+def _pct(v: float) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v:.1f} %"
+
+
+class UlimSlider(QSlider):
+    """A horizontal slider in centimetres with tick marks at the paper's 15/20/25 cm."""
+
+    def __init__(self, parent=None) -> None:
+        super().__init__(Qt.Orientation.Horizontal, parent)
+        self.setRange(*ULIM_RANGE_CM)
+        self.setPageStep(5)
+        self.setMinimumHeight(28)
+
+    def paintEvent(self, event) -> None:  # noqa: N802 (Qt's name)
+        super().paintEvent(event)
+        opt = QStyleOptionSlider()
+        self.initStyleOption(opt)
+        groove = self.style().subControlRect(QStyle.ComplexControl.CC_Slider, opt,
+                                             QStyle.SubControl.SC_SliderGroove, self)
+        handle = self.style().subControlRect(QStyle.ComplexControl.CC_Slider, opt,
+                                             QStyle.SubControl.SC_SliderHandle, self)
+        span = groove.width() - handle.width()
+        painter = QPainter(self)
+        painter.setPen(QPen(Qt.GlobalColor.darkRed, 2))
+        for mark in ULIM_MARKS_CM:
+            x = groove.x() + handle.width() / 2 + QStyle.sliderPositionFromValue(
+                self.minimum(), self.maximum(), mark, span)
+            painter.drawLine(int(x), self.height() - 7, int(x), self.height() - 1)
+        painter.end()
+
+
+class DataPanel(QWidget):
+    """Epoch header facts, the working CRS and the terrain layer choice.
+
+    Signals
+    -------
+    openRequested(int)
+        The user asked to open epoch 1 or 2.
+    """
+
+    openRequested = Signal(int)
+
+    def __init__(self, vm: ViewModel, parent=None) -> None:
+        super().__init__(parent)
+        self.vm = vm
+        layout = QVBoxLayout(self)
+        self._facts: dict[int, QLabel] = {}
+        for i in (1, 2):
+            box = QGroupBox(f"Epoch {i}")
+            inner = QVBoxLayout(box)
+            facts = _wrap(QLabel("Not opened"))
+            facts.setTextFormat(Qt.TextFormat.RichText)
+            button = QPushButton(f"Open epoch {i}…")
+            button.setToolTip(f"Open the LAS/LAZ point cloud of epoch {i} (Ctrl+{i})")
+            button.clicked.connect(lambda _=False, i=i: self.openRequested.emit(i))
+            inner.addWidget(facts)
+            inner.addWidget(button)
+            layout.addWidget(box)
+            self._facts[i] = facts
+        self.crs_label = _wrap(QLabel())
+        layout.addWidget(self.crs_label)
+
+        terrain = QGroupBox("Terrain")
+        form = QFormLayout(terrain)
+        self.terrain_epoch = _compact(QComboBox())
+        self.terrain_epoch.addItems(["Epoch 1", "Epoch 2"])
+        self.terrain_epoch.setToolTip("Which epoch's coarse terrain the map shows")
+        self.terrain_kind = _compact(QComboBox())
+        self.terrain_kind.addItems(["Hillshade", "Elevation"])
+        self.terrain_kind.setToolTip("Relief shading or elevation colours")
+        form.addRow("Show", self.terrain_epoch)
+        form.addRow("As", self.terrain_kind)
+        layout.addWidget(terrain)
+        layout.addStretch(1)
+        for combo in (self.terrain_epoch, self.terrain_kind):
+            combo.currentIndexChanged.connect(self._terrain_chosen)
+
+        vm.epochChanged.connect(self._show_epoch)
+        vm.previewChanged.connect(self._show_epoch)
+        vm.crsChanged.connect(self._show_crs)
+        for i in (1, 2):
+            self._show_epoch(i)
+        self._show_crs()
+
+    def _terrain_chosen(self) -> None:
+        self.vm.set_terrain(self.terrain_epoch.currentIndex() + 1,
+                            "hillshade" if self.terrain_kind.currentIndex() == 0 else "elevation")
+
+    def _show_epoch(self, i: int) -> None:
+        e = self.vm.epoch(i)
+        if e is None:
+            self._facts[i].setText("Not opened")
+            return
+        rows = "".join(f"<tr><td><b>{k}</b>&nbsp;</td><td>{v}</td></tr>" for k, v in e.facts())
+        state = "terrain shown" if e.preview is not None else "gridding the terrain…"
+        self._facts[i].setText(f"<table>{rows}</table><i>{state}</i>")
+
+    def _show_crs(self) -> None:
+        vm = self.vm
+        if vm.crs_problem:
+            self.crs_label.setText(f"<span style='color:#b00'>{vm.crs_problem}</span>")
+        elif vm.epoch(1) or vm.epoch(2):
+            text = f"Working CRS: {vm.working_crs_name}"
+            if vm.crs_warnings:
+                text += "<br><i>" + "<br>".join(vm.crs_warnings) + "</i>"
+            self.crs_label.setText(text)
+        else:
+            self.crs_label.setText("")
+
+    def facts_text(self, i: int) -> str:
+        """The shown facts of epoch ``i`` (plain text)."""
+        from PySide6.QtGui import QTextDocument
+
+        doc = QTextDocument()
+        doc.setHtml(self._facts[i].text())
+        return doc.toPlainText()
+
+
+class RunPanel(QWidget):
+    """Region, node grid, method and model, the run itself, ``ulim``, reference and colouring.
+
+    Signals
+    -------
+    drawRequested(), loadRegionRequested(), saveRegionRequested()
+    modelBrowseRequested(), referenceBrowseRequested()
+        Requests that need a file dialog or the canvas.
+    """
+
+    drawRequested = Signal()
+    loadRegionRequested = Signal()
+    saveRegionRequested = Signal()
+    modelBrowseRequested = Signal()
+    referenceBrowseRequested = Signal()
+
+    def __init__(self, vm: ViewModel, parent=None) -> None:
+        super().__init__(parent)
+        self.vm = vm
+        layout = QVBoxLayout(self)
+
+        region = QGroupBox("Region")
+        rl = QVBoxLayout(region)
+        self.region_label = _wrap(QLabel("No region"))
+        rl.addWidget(self.region_label)
+        row = QHBoxLayout()
+        for text, tip, signal in (
+                ("Draw", "Click vertices on the map, double-click to close (D)",
+                 self.drawRequested),
+                ("Load…", "Load a polygon from GeoJSON, WKT or a shapefile (Ctrl+G)",
+                 self.loadRegionRequested),
+                ("Save…", "Save the polygon as GeoJSON (Ctrl+Shift+G)", self.saveRegionRequested)):
+            button = QToolButton(text=text, toolTip=tip)
+            button.clicked.connect(signal)
+            row.addWidget(button)
+        clear = QToolButton(text="Clear", toolTip="Remove the region")
+        clear.clicked.connect(vm.clear_region)
+        row.addWidget(clear)
+        row.addStretch(1)
+        rl.addLayout(row)
+        layout.addWidget(region)
+
+        grid = QGroupBox("Node grid")
+        gl = QFormLayout(grid)
+        self.spacing = QDoubleSpinBox(decimals=2, minimum=1.0, maximum=1000.0, singleStep=1.0,
+                                      suffix=" m", value=vm.spacing)
+        self.spacing.setToolTip("Distance between nodes (a multiple of 5 cm; at least the 1 m "
+                                "node square)")
+        self.custom_origin = QCheckBox("Custom origin")
+        self.custom_origin.setToolTip("Anchor the lattice at a point of your own; by default "
+                                      "nodes sit at multiples of the spacing")
+        self.origin_x = QDoubleSpinBox(decimals=2, minimum=-1e8, maximum=1e8, singleStep=0.05)
+        self.origin_y = QDoubleSpinBox(decimals=2, minimum=-1e8, maximum=1e8, singleStep=0.05)
+        origin = QHBoxLayout()
+        for w in (self.origin_x, self.origin_y):
+            w.setEnabled(False)
+            origin.addWidget(w)
+        self.nodes_label = _wrap(QLabel("No nodes"))
+        gl.addRow("Spacing", self.spacing)
+        gl.addRow(self.custom_origin)
+        gl.addRow("Origin X, Y", origin)
+        gl.addRow(self.nodes_label)
+        layout.addWidget(grid)
+        self.spacing.valueChanged.connect(self._spacing_changed)
+        self.custom_origin.toggled.connect(self._origin_changed)
+        self.origin_x.valueChanged.connect(self._origin_changed)
+        self.origin_y.valueChanged.connect(self._origin_changed)
+
+        method = QGroupBox("Method")
+        ml = QFormLayout(method)
+        self.method = _compact(QComboBox())
+        self.method.addItem("U-Net (the paper's method)", "unet")
+        self.method.addItem("None (median of all points, w/o filtering)", "none")
+        self.method.setToolTip("U-Net corrects vegetation with a trained network; 'none' is the "
+                               "unfiltered baseline")
+        self.model = QLineEdit(readOnly=True, placeholderText="default model (not installed)")
+        self.model.setToolTip("U-Net checkpoint file (.pt)")
+        browse = QToolButton(text="Browse…", toolTip="Choose a U-Net checkpoint (Ctrl+M)")
+        browse.clicked.connect(self.modelBrowseRequested)
+        model_row = QHBoxLayout()
+        model_row.addWidget(self.model, 1)
+        model_row.addWidget(browse)
+        ml.addRow("Method", self.method)
+        ml.addRow("Model", model_row)
+        layout.addWidget(method)
+        self.method.currentIndexChanged.connect(
+            lambda: vm.set_method(self.method.currentData()))
+
+        run_row = QHBoxLayout()
+        self.run_button = QPushButton("Run")
+        self.run_button.setToolTip("Compute the displacements (F5)")
+        self.run_button.clicked.connect(vm.start_run)
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.setToolTip("Stop the running job (Shift+F5)")
+        self.cancel_button.setEnabled(False)
+        self.cancel_button.clicked.connect(vm.cancel_run)
+        run_row.addWidget(self.run_button)
+        run_row.addWidget(self.cancel_button)
+        layout.addLayout(run_row)
+        self.progress = QProgressBar(minimum=0, maximum=1000, textVisible=False)
+        self.stage = _wrap(QLabel(""))
+        self.result_label = _wrap(QLabel(""))
+        layout.addWidget(self.progress)
+        layout.addWidget(self.stage)
+        layout.addWidget(self.result_label)
+
+        view = QGroupBox("Result view")
+        vl = QFormLayout(view)
+        ulim_row = QHBoxLayout()
+        self.ulim_slider = UlimSlider()
+        self.ulim_slider.setToolTip("Uncertainty limit ulim: only cells with a correction "
+                                    "uncertainty below it count (marks at 15, 20, 25 cm)")
+        self.ulim_spin = QSpinBox(minimum=ULIM_RANGE_CM[0], maximum=ULIM_RANGE_CM[1],
+                                  suffix=" cm")
+        self.ulim_spin.setToolTip(self.ulim_slider.toolTip())
+        ulim_row.addWidget(self.ulim_slider, 1)
+        ulim_row.addWidget(self.ulim_spin)
+        self.reference = _compact(QComboBox())
+        self.reference.addItem("No reference", REFERENCE_NONE)
+        self.reference.addItem("Stable area (zero displacement)", REFERENCE_ZERO)
+        self.reference.addItem("Reference file…", "file")
+        self.reference.setToolTip("What the displacements are compared with")
+        self.colour = _compact(QComboBox())
+        for text, mode in (("Automatic", "auto"), ("Displacement", "displacement"),
+                           ("Uncertainty", "uncertainty"), ("Error class", "error")):
+            self.colour.addItem(text, mode)
+        self.colour.setToolTip("How the nodes are coloured (automatic: error classes with a "
+                               "reference, else displacement)")
+        vl.addRow("ulim", ulim_row)
+        vl.addRow("Reference", self.reference)
+        vl.addRow("Colour by", self.colour)
+        layout.addWidget(view)
+        layout.addStretch(1)
+
+        self._ulim_timer = QTimer(self, singleShot=True, interval=ULIM_COALESCE_MS)
+        self._ulim_timer.timeout.connect(self._apply_ulim)
+        self.ulim_slider.valueChanged.connect(self._ulim_moved)
+        self.ulim_spin.valueChanged.connect(self._ulim_moved)
+        self.reference.activated.connect(self._reference_chosen)
+        self.colour.currentIndexChanged.connect(
+            lambda: vm.set_colour_by(self.colour.currentData()))
+
+        vm.regionChanged.connect(self._show_region)
+        vm.nodesChanged.connect(self._show_nodes)
+        vm.resultChanged.connect(self._show_result_state)
+        vm.runBusyChanged.connect(self._busy)
+        vm.runProgress.connect(self._progress)
+        vm.settingsChanged.connect(self.sync)
+        self.sync()
+        self._show_region()
+        self._show_nodes()
+
+    # ------------------------------------------------------------------ from the view model
+
+    def sync(self) -> None:
+        """Set every control from the view model without echoing edits back."""
+        vm = self.vm
+        widgets = (self.spacing, self.custom_origin, self.origin_x, self.origin_y, self.method,
+                   self.ulim_slider, self.ulim_spin, self.reference, self.colour)
+        blockers = [QSignalBlocker(w) for w in widgets]
+        self.spacing.setValue(vm.spacing)
+        self.custom_origin.setChecked(vm.origin is not None)
+        for w, v in zip((self.origin_x, self.origin_y), vm.origin or (0.0, 0.0)):
+            w.setValue(v)
+            w.setEnabled(vm.origin is not None)
+        self.method.setCurrentIndex(self.method.findData(vm.method))
+        self.model.setText(str(vm.model) if vm.model else "")
+        cm = int(round(vm.ulim * 100))
+        self.ulim_slider.setValue(cm)
+        self.ulim_spin.setValue(cm)
+        spec = vm.reference_spec
+        self.reference.setCurrentIndex(self.reference.findData(spec)
+                                       if spec in (REFERENCE_NONE, REFERENCE_ZERO) else 2)
+        self.reference.setItemText(2, "Reference file…" if spec in (REFERENCE_NONE, REFERENCE_ZERO)
+                                   else f"File: {spec}")
+        self.colour.setCurrentIndex(self.colour.findData(vm.colour_by))
+        del blockers
+
+    def _show_region(self) -> None:
+        r = self.vm.region
+        if r is None:
+            self.region_label.setText("No region: draw one on the map or load a file")
+            return
+        source = self.vm.region_source or ""
+        self.region_label.setText(f"Area {r.area:,.0f} m² ({r.area / 1e4:.2f} ha), "
+                                  f"{source}")
+
+    def _show_nodes(self) -> None:
+        vm = self.vm
+        if vm.nodes is not None:
+            self.nodes_label.setText(f"{len(vm.nodes):,} nodes inside the region")
+        elif vm.nodes_problem:
+            self.nodes_label.setText(f"<span style='color:#b00'>{vm.nodes_problem}</span>")
+        else:
+            self.nodes_label.setText("No nodes")
+
+    def _show_result_state(self) -> None:
+        vm = self.vm
+        if vm.result is None:
+            self.result_label.setText("")
+        elif vm.result_stale:
+            self.result_label.setText("<span style='color:#b00'>The result is out of date: "
+                                      "the inputs changed. Run again.</span>")
+        else:
+            d = vm.result.displacement
+            self.result_label.setText(f"Result: {d.method}, {len(d.nodes):,} nodes")
+        self.ulim_slider.setEnabled(vm.result is None or vm.has_uncertainty)
+        self.ulim_spin.setEnabled(vm.result is None or vm.has_uncertainty)
+
+    def _busy(self, busy: bool) -> None:
+        self.run_button.setText("Restart" if busy else "Run")
+        self.cancel_button.setEnabled(busy)
+        if not busy:
+            self.progress.setValue(0)
+            self.stage.setText("")
+
+    def _progress(self, fraction: float, message: str) -> None:
+        self.progress.setValue(int(fraction * 1000))
+        self.stage.setText(message)
+
+    # ------------------------------------------------------------------ to the view model
+
+    def _spacing_changed(self, value: float) -> None:
+        # Nodes must fall on the 5 cm cell corners.
+        snapped = round(value / 0.05) * 0.05
+        self.vm.set_spacing(round(snapped, 2))
+
+    def _origin_changed(self) -> None:
+        custom = self.custom_origin.isChecked()
+        for w in (self.origin_x, self.origin_y):
+            w.setEnabled(custom)
+        if custom:
+            self.vm.set_origin((round(round(self.origin_x.value() / 0.05) * 0.05, 2),
+                                round(round(self.origin_y.value() / 0.05) * 0.05, 2)))
+        else:
+            self.vm.set_origin(None)
+
+    def _ulim_moved(self, cm: int) -> None:
+        with QSignalBlocker(self.ulim_slider), QSignalBlocker(self.ulim_spin):
+            self.ulim_slider.setValue(cm)
+            self.ulim_spin.setValue(cm)
+        if not self._ulim_timer.isActive():
+            self._ulim_timer.start()
+
+    def _apply_ulim(self) -> None:
+        self.vm.set_ulim(self.ulim_spin.value() / 100)
+
+    def _reference_chosen(self, index: int) -> None:
+        data = self.reference.itemData(index)
+        if data == "file":
+            self.referenceBrowseRequested.emit()
+            self.sync()
+        else:
+            self.vm.set_reference(data)
+
+
+class StatsPanel(QWidget):
+    """Figures of the shown result, a histogram, and the TOPSIS comparison of variants."""
+
+    def __init__(self, vm: ViewModel, parent=None) -> None:
+        super().__init__(parent)
+        self.vm = vm
+        layout = QVBoxLayout(self)
+        self.title = QLabel("No result yet")
+        self.title.setStyleSheet("font-weight: bold")
+        layout.addWidget(self.title)
+        self.form = QFormLayout()
+        layout.addLayout(self.form)
+        self.values: dict[str, QLabel] = {}
+        self.plot = pg.PlotWidget()
+        self.plot.setMinimumHeight(130)
+        self.plot.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
+        self.plot.setMenuEnabled(False)
+        self.plot.setMouseEnabled(False, False)
+        self.plot.getAxis("left").setLabel("nodes")
+        self._bars = pg.BarGraphItem(x=[], height=[], width=1.0, brush=(60, 110, 180))
+        self.plot.addItem(self._bars)
+        layout.addWidget(self.plot, 1)
+
+        compare = QGroupBox("Comparison (TOPSIS)")
+        cl = QVBoxLayout(compare)
+        self.table = QTableWidget(0, 5)
+        self.table.setHorizontalHeaderLabels(["Variant", "RMSE [cm]", "Det. [%]", "Outl. [%]",
+                                              "TIndex"])
+        self.table.horizontalHeader().setSectionResizeMode(0, QHeaderView.ResizeMode.Stretch)
+        self.table.verticalHeader().hide()
+        self.table.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+        self.table.setMinimumHeight(90)
+        self.compare_note = _wrap(QLabel(""))
+        row = QHBoxLayout()
+        add = QToolButton(text="Add current", toolTip="Keep the shown result at this ulim as a "
+                                                      "variant")
+        add.clicked.connect(vm.add_variant)
+        clear = QToolButton(text="Clear", toolTip="Forget the variants")
+        clear.clicked.connect(vm.clear_variants)
+        row.addWidget(add)
+        row.addWidget(clear)
+        row.addStretch(1)
+        cl.addWidget(self.table)
+        cl.addWidget(self.compare_note)
+        cl.addLayout(row)
+        layout.addWidget(compare)
+
+        vm.displayChanged.connect(self.refresh)
+        vm.resultChanged.connect(self.refresh)
+        vm.comparisonChanged.connect(self.refresh_comparison)
+        self.refresh()
+        self.refresh_comparison()
+
+    def _set_rows(self, rows: list[tuple[str, str]]) -> None:
+        names = [n for n, _ in rows]
+        if names != list(self.values):
+            while self.form.rowCount():
+                self.form.removeRow(0)
+            self.values = {}
+            for name in names:
+                label = QLabel()
+                label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+                self.form.addRow(name, label)
+                self.values[name] = label
+        for name, text in rows:
+            self.values[name].setText(text)
+
+    def shown(self) -> dict[str, str]:
+        """The figures as displayed, by name (for tests and the screenshot check)."""
+        return {name: label.text() for name, label in self.values.items()}
+
+    def refresh(self) -> None:
+        """Show the figures of the current display."""
+        vm = self.vm
+        d = vm.display
+        if d is None:
+            self.title.setText("No result yet")
+            self._set_rows([])
+            self._bars.setOpts(x=[], height=[])
+            return
+        s = vm.summary
+        stale = " (out of date)" if vm.result_stale else ""
+        ulim = f", ulim {d.ulim * 100:.0f} cm" if d.ulim is not None else ""
+        self.title.setText(f"{d.method}{ulim}{stale}")
+        if vm.evaluation is not None:
+            m = vm.evaluation.metrics
+            rows = [("RMSE", _cm(m.rmse_m)), ("Determined", _pct(m.determined_pct)),
+                    ("Outliers (> 45 cm)", _pct(m.outliers_pct)),
+                    ("Mean error", _cm(m.mean_error_m)), ("NMAD", _cm(m.nmad_m)),
+                    ("Nodes", f"{m.n_determined:,} of {m.n_reference:,} determined")]
+            hist = error_histogram(vm.evaluation)
+            self.plot.getAxis("bottom").setLabel("error [cm]")
+        else:
+            rows = [("Determined", f"{s.n_determined:,} of {s.n_nodes:,} "
+                                   f"({_pct(s.determined_pct)})"),
+                    ("Mean dz", _cm(s.mean)), ("Median dz", _cm(s.median)),
+                    ("Std dz", _cm(s.std)), ("Min dz", _cm(s.minimum)),
+                    ("Max dz", _cm(s.maximum))]
+            hist = histogram(d.dz[d.determined])
+            self.plot.getAxis("bottom").setLabel("dz [cm]")
+        self._set_rows(rows)
+        if hist.counts.size:
+            centres = 50 * (hist.edges[:-1] + hist.edges[1:])
+            self._bars.setOpts(x=centres, height=hist.counts,
+                               width=100 * float(np.diff(hist.edges)[0]))
+        else:
+            self._bars.setOpts(x=[], height=[])
+
+    def refresh_comparison(self) -> None:
+        """Rank the kept variants against the reference."""
+        ranked = self.vm.comparison()
+        self.table.setRowCount(len(ranked))
+        for r, v in enumerate(ranked):
+            m = v.metrics
+            cells = (v.label, f"{m.rmse_cm:.1f}", f"{m.determined_pct:.1f}",
+                     f"{m.outliers_pct:.1f}", "" if not math.isfinite(v.tindex)
+                     else f"{v.tindex:.3f}")
+            for c, text in enumerate(cells):
+                self.table.setItem(r, c, QTableWidgetItem(text))
+        n = self.vm.variant_count
+        if self.vm.reference_spec == REFERENCE_NONE:
+            self.compare_note.setText(f"{n} variant(s) kept; choose a reference to rank them.")
+        elif n < 2:
+            self.compare_note.setText("Run or add at least two variants to rank them.")
+        else:
+            self.compare_note.setText(f"{n} variants ranked, best first.")

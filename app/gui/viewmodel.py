@@ -1,0 +1,1021 @@
+"""The application state, and the only place that calls the engine.
+
+:class:`ViewModel` holds everything a session knows: the two epochs with
+their header facts and terrain previews, the working CRS, the region, the
+node grid, the method and model, ``ulim``, the reference, the result and the
+project. Widgets read its properties and call its methods; it tells them
+what changed through signals and never touches a widget. Long work runs in
+:class:`~app.gui.worker.JobRunner` threads; engine errors come out as the
+``error`` signal (a title and the engine's message) and unexpected ones as
+``crashed`` (a traceback), for the window to show as dialogs.
+
+Moving ``ulim`` re-thresholds the cached per-cell predictions with
+:func:`core.displacement.rethreshold`; the network never runs again for it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import shapely
+from PySide6.QtCore import QObject, Signal
+from PySide6.QtGui import QImage
+
+from app.gui import project as projectfile
+from app.gui.nodeview import COLOUR_MODES, NodeView, node_uncertainty, planned, result_view
+from app.gui.statistics import DisplacementSummary, summarize
+from app.gui.worker import JobRunner
+from core import reading
+from core.config import METHODS, PipelineConfig
+from core.crs import describe, epsg_code
+from core.displacement import Displacement, check_ulim, rethreshold
+from core.errors import CRSError, EmptyDataError, OutputError, SubsidenceError
+from core.evaluation import (Evaluation, Reference, Variant, default_label, evaluate,
+                             load_reference, rank_variants)
+from core.nodes import NodeGrid, Region, make_nodes, read_region
+from core.progress import Progress
+
+log = logging.getLogger(__name__)
+
+#: Reference words besides a file path.
+REFERENCE_NONE = "none"
+REFERENCE_ZERO = "zero"
+DEFAULT_SPACING = 10.0
+DEFAULT_ULIM = 0.20
+STATISTICS_CSV = "statistics.csv"
+
+
+@dataclass
+class Epoch:
+    """One opened point cloud.
+
+    Attributes
+    ----------
+    path : Path
+    info : reading.CloudInfo
+        Header facts.
+    preview : core.preview.TerrainPreview or None
+        Coarse terrain, once the worker has gridded it.
+    preview_crs : str or None
+        WKT of the CRS the preview was asked in (``None``: the file's own).
+    """
+
+    path: Path
+    info: reading.CloudInfo
+    preview: object | None = None
+    preview_crs: str | None = None
+
+    def facts(self) -> list[tuple[str, str]]:
+        """Header facts as ``(label, text)`` rows for display."""
+        info = self.info
+        b = info.bounds
+        date = info.creation_date.isoformat() if info.creation_date else "not stated"
+        return [("File", self.path.name),
+                ("Points", f"{info.point_count:,}"),
+                ("Format", f"LAS {info.version}, point format {info.point_format}"
+                           f"{', LAZ' if info.compressed else ''}"),
+                ("CRS", describe(info.horizontal_crs)),
+                ("Vertical", describe(info.vertical_crs) if info.vertical_crs is not None
+                 else "not stated"),
+                ("Z unit", info.z_unit + (" (converted to metre)" if info.z_to_metre != 1
+                                          else "")),
+                ("X", f"{b[0]:.2f} … {b[3]:.2f}"),
+                ("Y", f"{b[1]:.2f} … {b[4]:.2f}"),
+                ("Z", f"{b[2]:.2f} … {b[5]:.2f}"),
+                ("Date", date)]
+
+
+def _file_identity(path: str | Path | None) -> list | None:
+    """Path, size and modification time: enough to notice a replaced input file."""
+    if path is None:
+        return None
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError:
+        return [str(p.resolve()), None, None]
+    return [str(p.resolve()), st.st_size, st.st_mtime_ns]
+
+
+def _overlaps(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def _box(b) -> str:
+    return f"x {b[0]:.2f} … {b[2]:.2f}, y {b[1]:.2f} … {b[3]:.2f}"
+
+
+class ViewModel(QObject):
+    """All state of one window, and every call into :mod:`core`.
+
+    Signals
+    -------
+    epochChanged(int)
+        Epoch 1 or 2 was opened or closed.
+    previewChanged(int)
+        The terrain preview of an epoch is ready (or gone).
+    crsChanged()
+        The working CRS or its warnings changed.
+    regionChanged()
+        The region polygon changed.
+    nodesChanged()
+        The node grid changed (or became invalid).
+    resultChanged()
+        A result arrived or was dropped, or it became (out of) date.
+    displayChanged()
+        What the map and statistics show changed (``ulim``, reference, colouring).
+    comparisonChanged()
+        The variants compared with TOPSIS changed.
+    settingsChanged()
+        Method, model, spacing, origin, ``ulim``, reference or colouring was set
+        (panels resynchronise their controls).
+    runBusyChanged(bool), runProgress(float, str)
+        State of the displacement run.
+    backgroundProgress(float, str)
+        Previews, loading and saving.
+    projectSaved(str)
+        A project save finished (its path).
+    error(str, str)
+        An engine error for a dialog: title and message.
+    crashed(str)
+        An unexpected exception's traceback, for the crash dialog.
+    notice(str)
+        A passing message for the status bar.
+    dirtyChanged(bool)
+        Whether there are unsaved changes.
+    projectPathChanged()
+        The project file was set.
+    terrainChanged()
+        The terrain raster to show changed (epoch, kind or a new preview).
+    """
+
+    epochChanged = Signal(int)
+    previewChanged = Signal(int)
+    crsChanged = Signal()
+    regionChanged = Signal()
+    nodesChanged = Signal()
+    resultChanged = Signal()
+    displayChanged = Signal()
+    comparisonChanged = Signal()
+    settingsChanged = Signal()
+    runBusyChanged = Signal(bool)
+    runProgress = Signal(float, str)
+    backgroundProgress = Signal(float, str)
+    projectSaved = Signal(str)
+    error = Signal(str, str)
+    crashed = Signal(str)
+    notice = Signal(str)
+    dirtyChanged = Signal(bool)
+    projectPathChanged = Signal()
+    terrainChanged = Signal()
+
+    def __init__(self, parent: QObject | None = None) -> None:
+        super().__init__(parent)
+        self._epochs: dict[int, Epoch | None] = {1: None, 2: None}
+        self.working_crs = None
+        self.crs_warnings: tuple[str, ...] = ()
+        self.crs_problem: str | None = None
+        self.region: Region | None = None
+        self.region_source: str | None = None
+        self.spacing = DEFAULT_SPACING
+        self.origin: tuple[float, float] | None = None
+        self.nodes: NodeGrid | None = None
+        self.nodes_problem: str | None = None
+        self.method = "unet"
+        self.model: Path | None = None
+        self.ulim = DEFAULT_ULIM
+        self.reference_spec = REFERENCE_NONE
+        self.colour_by = "auto"
+        self.terrain_epoch = 1
+        self.terrain_kind = "hillshade"
+        self.result = None               # core.pipeline.RunResult
+        self.result_inputs: dict | None = None
+        self.display: Displacement | None = None
+        self.evaluation: Evaluation | None = None
+        self.summary: DisplacementSummary | None = None
+        self._reference: Reference | None = None
+        self._variants: dict[str, Displacement] = {}
+        self._run_inputs: dict | None = None
+        self.dirty = False
+        self.project_path: Path | None = None
+
+        self.run_job = JobRunner("run", self)
+        self.run_job.busyChanged.connect(self.runBusyChanged)
+        self.run_job.progress.connect(self.runProgress)
+        self.run_job.finished.connect(self._on_run_finished)
+        self.run_job.cancelled.connect(lambda: self.notice.emit("Run cancelled"))
+        self.run_job.failed.connect(lambda m: self.error.emit("The run stopped", m))
+        self.run_job.crashed.connect(self.crashed)
+        self._preview_jobs = {i: self._background(f"preview{i}") for i in (1, 2)}
+        self._preview_jobs[1].finished.connect(lambda p: self._on_preview(1, p))
+        self._preview_jobs[2].finished.connect(lambda p: self._on_preview(2, p))
+        self._load_job = self._background("load")
+        self._load_job.finished.connect(self._on_result_loaded)
+        self._save_job = self._background("save")
+        self._save_job.finished.connect(self._on_saved)
+        self._demo_job = self._background("demo")
+        self._demo_job.finished.connect(self._on_demo_written)
+
+    def _background(self, name: str) -> JobRunner:
+        job = JobRunner(name, self)
+        job.progress.connect(self.backgroundProgress)
+        job.failed.connect(lambda m: self.error.emit("That did not work", m))
+        job.crashed.connect(self.crashed)
+        return job
+
+    @property
+    def jobs(self) -> tuple[JobRunner, ...]:
+        """Every job runner, for shutdown and tests."""
+        return (self.run_job, *self._preview_jobs.values(), self._load_job, self._save_job,
+                self._demo_job)
+
+    def shutdown(self) -> None:
+        """Cancel all jobs and wait for their threads (before the window goes)."""
+        for job in self.jobs:
+            job.shutdown()
+
+    # ------------------------------------------------------------------ state helpers
+
+    def _set_dirty(self, dirty: bool = True) -> None:
+        if dirty != self.dirty:
+            self.dirty = dirty
+            self.dirtyChanged.emit(dirty)
+
+    def _fail(self, title: str, exc: SubsidenceError) -> None:
+        log.info("%s: %s", title, exc)
+        self.error.emit(title, str(exc))
+
+    def epoch(self, i: int) -> Epoch | None:
+        """Epoch ``i`` (1 or 2), or ``None``."""
+        return self._epochs[i]
+
+    @property
+    def config(self) -> PipelineConfig:
+        """Parameters of the next run, from the current settings."""
+        return PipelineConfig(method=self.method, ulim=self.ulim, node_spacing=self.spacing,
+                              node_origin=self.origin or (0.0, 0.0))
+
+    def inputs(self) -> dict:
+        """Fingerprint of what a run depends on (``ulim`` and the reference do not count)."""
+        return {"epoch1": _file_identity(self._epochs[1] and self._epochs[1].path),
+                "epoch2": _file_identity(self._epochs[2] and self._epochs[2].path),
+                "region": self.region.geometry.wkt if self.region else None,
+                "spacing": self.spacing, "origin": list(self.origin) if self.origin else None,
+                "method": self.method,
+                "model": _file_identity(self.model) if self.method == "unet" else None}
+
+    @property
+    def working_crs_name(self) -> str:
+        """Short name of the working CRS for display."""
+        return describe(self.working_crs)
+
+    @property
+    def result_stale(self) -> bool:
+        """Whether the inputs changed since the result was computed."""
+        return self.result is not None and self.inputs() != self.result_inputs
+
+    # ------------------------------------------------------------------ epochs
+
+    def open_epoch(self, i: int, path: str | Path) -> bool:
+        """Read the header of ``path`` as epoch ``i``; grid its preview in the background.
+
+        Returns whether it was opened; a refusal is reported through ``error``.
+        """
+        path = Path(path)
+        try:
+            info = reading.inspect_cloud(path)
+            if info.point_count == 0:
+                raise EmptyDataError(f"{path}: the file holds no points")
+            if info.crs_problem is not None:
+                raise CRSError(info.crs_problem)
+        except SubsidenceError as exc:
+            self._fail(f"Epoch {i} cannot be opened", exc)
+            return False
+        self._epochs[i] = Epoch(path, info)
+        log.info("epoch %d: %s, %d points", i, path, info.point_count)
+        self.epochChanged.emit(i)
+        self._reconcile()
+        self._refresh_previews()
+        self._after_input_change()
+        return True
+
+    def close_epoch(self, i: int) -> None:
+        """Forget epoch ``i``."""
+        self._preview_jobs[i].cancel()
+        self._epochs[i] = None
+        self.epochChanged.emit(i)
+        self.previewChanged.emit(i)
+        self.terrainChanged.emit()
+        self._reconcile()
+        self._after_input_change()
+
+    def _reconcile(self) -> None:
+        """Decide the working CRS and check coverage as soon as both epochs are known."""
+        e1, e2 = self._epochs[1], self._epochs[2]
+        self.crs_problem, self.crs_warnings = None, ()
+        first = e1 or e2
+        self.working_crs = first.info.horizontal_crs if first else None
+        if e1 and e2:
+            try:
+                epochs = reading.reconcile_crs(e1.info, e2.info)
+                self.working_crs, self.crs_warnings = epochs.crs, epochs.warnings
+                ext1 = reading.extent_in(e1.info, epochs.crs)
+                ext2 = reading.extent_in(e2.info, epochs.crs)
+                if not _overlaps(ext1, ext2):
+                    raise EmptyDataError(
+                        f"the epochs do not overlap: epoch 1 covers {_box(ext1)}, epoch 2 "
+                        f"{_box(ext2)}")
+            except SubsidenceError as exc:
+                self.crs_problem = str(exc)
+                self._fail("The epochs cannot be compared", exc)
+        self.crsChanged.emit()
+
+    def _preview_target(self, i: int):
+        """The CRS epoch ``i``'s preview must be in: the working CRS if it differs."""
+        e = self._epochs[i]
+        if (e is None or self.crs_problem or self.working_crs is None
+                or e.info.horizontal_crs is None
+                or e.info.horizontal_crs.equals(self.working_crs, ignore_axis_order=True)):
+            return None
+        return self.working_crs
+
+    def _refresh_previews(self) -> None:
+        from core.preview import terrain_preview
+
+        for i, e in self._epochs.items():
+            if e is None:
+                continue
+            target = self._preview_target(i)
+            wkt = target.to_wkt() if target is not None else None
+            if e.preview is not None and e.preview_crs == wkt:
+                continue
+            e.preview, e.preview_crs = None, wkt
+            info = e.info
+
+            def job(progress, cancelled, info=info, target=target):
+                return terrain_preview(info, target, progress=Progress.of(progress, cancelled))
+
+            self._preview_jobs[i].start(job)
+
+    def _on_preview(self, i: int, preview) -> None:
+        e = self._epochs[i]
+        if e is not None:
+            e.preview = preview
+        self.previewChanged.emit(i)
+        if i == self.terrain_epoch or self.terrain() is None:
+            self.terrainChanged.emit()
+
+    def set_terrain(self, epoch: int, kind: str) -> None:
+        """Which epoch's preview the map shows, as ``"hillshade"`` or ``"elevation"``."""
+        if epoch not in (1, 2) or kind not in ("hillshade", "elevation"):
+            raise ValueError(f"terrain must be epoch 1 or 2, hillshade or elevation; got "
+                             f"{epoch!r}, {kind!r}")
+        if (epoch, kind) != (self.terrain_epoch, self.terrain_kind):
+            self.terrain_epoch, self.terrain_kind = epoch, kind
+            self.terrainChanged.emit()
+
+    def terrain(self) -> tuple[np.ndarray, tuple[float, float, float, float]] | None:
+        """The raster to show and its bounds: the chosen epoch's, else the other's."""
+        for i in (self.terrain_epoch, 3 - self.terrain_epoch):
+            e = self._epochs[i]
+            if e is not None and e.preview is not None:
+                p = e.preview
+                values = p.hillshade if self.terrain_kind == "hillshade" else p.elevation.values
+                return values, p.grid.bounds
+        return None
+
+    def data_bounds(self) -> tuple[float, float, float, float] | None:
+        """Union of the epochs' header extents in the working CRS, if any epoch is open."""
+        boxes = []
+        for e in self._epochs.values():
+            if e is None:
+                continue
+            try:
+                boxes.append(reading.extent_in(e.info, self.working_crs))
+            except CRSError:
+                b = e.info.bounds
+                boxes.append((b[0], b[1], b[3], b[4]))
+        if not boxes:
+            return None
+        b = np.array(boxes)
+        return (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
+
+    # ------------------------------------------------------------------ region and nodes
+
+    def set_region_vertices(self, points, source: str = "drawn") -> bool:
+        """Set the region to the polygon through ``points`` (working CRS)."""
+        pts = [(float(x), float(y)) for x, y in points]
+        if len(pts) < 3:
+            self.notice.emit("A region needs at least three vertices")
+            return False
+        try:
+            region = read_region(shapely.Polygon(pts).wkt, self.working_crs)
+        except SubsidenceError as exc:
+            self.notice.emit(f"Region not changed: {exc}")
+            return False
+        self._set_region(region, source)
+        return True
+
+    def load_region(self, path: str | Path) -> bool:
+        """Read a region polygon from GeoJSON, WKT, a shapefile or a GeoPackage."""
+        try:
+            region = read_region(path, self.working_crs)
+        except SubsidenceError as exc:
+            self._fail("The region cannot be read", exc)
+            return False
+        self._set_region(region, str(path))
+        for warning in region.warnings:
+            self.notice.emit(warning)
+        return True
+
+    def clear_region(self) -> None:
+        """Remove the region (and with it the node grid)."""
+        self.region, self.region_source = None, None
+        self.regionChanged.emit()
+        self._update_nodes()
+
+    def _set_region(self, region: Region, source: str) -> None:
+        self.region, self.region_source = region, source
+        self.regionChanged.emit()
+        self._update_nodes()
+
+    @property
+    def region_editable(self) -> bool:
+        """Whether the region is one polygon without holes (the canvas can edit it)."""
+        g = self.region.geometry if self.region else None
+        return g is not None and g.geom_type == "Polygon" and not g.interiors
+
+    def region_vertices(self) -> list[tuple[float, float]]:
+        """Exterior vertices of an editable region, without the closing repeat."""
+        if not self.region_editable:
+            return []
+        return [tuple(c) for c in self.region.geometry.exterior.coords[:-1]]
+
+    def region_rings(self) -> list[np.ndarray]:
+        """Every ring of the region as an ``(n, 2)`` array, for drawing."""
+        if self.region is None:
+            return []
+        rings = []
+        for part in shapely.get_parts(self.region.geometry):
+            rings.append(np.asarray(part.exterior.coords))
+            rings.extend(np.asarray(r.coords) for r in part.interiors)
+        return rings
+
+    def save_region(self, path: str | Path, overwrite: bool = False) -> bool:
+        """Save the region as GeoJSON (with a ``crs`` member naming the working CRS)."""
+        from core.export import write_atomically
+
+        if self.region is None:
+            self.notice.emit("There is no region to save")
+            return False
+        data = {"type": "FeatureCollection",
+                "features": [{"type": "Feature", "properties": {"source": self.region_source},
+                              "geometry": shapely.geometry.mapping(self.region.geometry)}]}
+        code = epsg_code(self.working_crs) if self.working_crs is not None else None
+        if code is not None:
+            data["crs"] = {"type": "name",
+                           "properties": {"name": f"urn:ogc:def:crs:EPSG::{code}"}}
+        text = json.dumps(data, indent=1)
+        path = Path(path)
+        try:
+            write_atomically(path.parent, {
+                path.name: lambda p: p.write_text(text, encoding="utf-8")}, overwrite)
+        except SubsidenceError as exc:
+            self._fail("The region cannot be saved", exc)
+            return False
+        self.notice.emit(f"Region saved as {path}")
+        return True
+
+    def set_spacing(self, spacing: float) -> None:
+        """Node spacing in metres."""
+        if spacing != self.spacing:
+            self.spacing = float(spacing)
+            self._update_nodes()
+
+    def set_origin(self, origin: tuple[float, float] | None) -> None:
+        """A lattice point, or ``None`` for the default (0, 0)."""
+        origin = None if origin is None else (float(origin[0]), float(origin[1]))
+        if origin != self.origin:
+            self.origin = origin
+            self._update_nodes()
+
+    def _update_nodes(self) -> None:
+        self.nodes, self.nodes_problem = None, None
+        if self.region is not None:
+            try:
+                self.nodes = make_nodes(self.region, self.config)
+            except SubsidenceError as exc:
+                self.nodes_problem = str(exc)
+        self.nodesChanged.emit()
+        self._after_input_change()
+
+    # ------------------------------------------------------------------ method, model
+
+    def set_method(self, method: str) -> None:
+        """``"unet"`` or ``"none"``."""
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        if method != self.method:
+            self.method = method
+            self._after_input_change()
+
+    def set_model(self, path: str | Path | None) -> None:
+        """U-Net checkpoint, or ``None`` for the shipped default."""
+        path = None if path in (None, "") else Path(path)
+        if path != self.model:
+            self.model = path
+            self._after_input_change()
+
+    def _after_input_change(self) -> None:
+        self._set_dirty()
+        self.resultChanged.emit()
+        self.displayChanged.emit()
+
+    # ------------------------------------------------------------------ running
+
+    def check_ready(self) -> str | None:
+        """Why a run cannot start now, in plain words; ``None`` when it can."""
+        from core.pipeline import DEFAULT_MODEL
+
+        if self._epochs[1] is None or self._epochs[2] is None:
+            return "Open both epochs first (File → Open epoch 1 / epoch 2)."
+        if self.crs_problem:
+            return self.crs_problem
+        if self.region is None:
+            return "Draw or load a region polygon first."
+        if self.nodes is None:
+            return self.nodes_problem or "The region holds no nodes."
+        if self.method == "unet":
+            if self.model is None and not DEFAULT_MODEL.exists():
+                return ("No U-Net model is selected and no default model is installed. "
+                        "Choose a checkpoint file (Run panel → Model → Browse…), "
+                        "or use the method 'none'.")
+            if self.model is not None and not self.model.exists():
+                return f"The model file {self.model} does not exist."
+        return None
+
+    def start_run(self) -> bool:
+        """Start a displacement run with the current settings (cancels a running one)."""
+        problem = self.check_ready()
+        if problem:
+            self.error.emit("Cannot run yet", problem)
+            return False
+        p1, p2 = self._epochs[1].path, self._epochs[2].path
+        wkt, config, model = self.region.geometry.wkt, self.config, self.model
+
+        def job(progress, cancelled):
+            from core import pipeline
+
+            return pipeline.run(p1, p2, wkt, config, model=model, progress=progress,
+                                cancelled=cancelled)
+
+        self._run_inputs = self.inputs()
+        self.run_job.start(job)
+        return True
+
+    def cancel_run(self) -> None:
+        """Ask the running job to stop."""
+        self.run_job.cancel()
+
+    def _on_run_finished(self, result) -> None:
+        self.set_result(result, self._run_inputs)
+        d = self.display
+        self.add_variant()
+        self.notice.emit(f"Run finished: {int(d.determined.sum())} of {len(d.nodes)} nodes "
+                         "determined")
+
+    def set_result(self, result, inputs: dict | None) -> None:
+        """Show ``result`` (a :class:`core.pipeline.RunResult`) computed from ``inputs``."""
+        self.result, self.result_inputs = result, inputs
+        self._reference = None
+        self._load_reference()
+        self._rethreshold()
+        self._set_dirty()
+        self.resultChanged.emit()
+
+    def clear_result(self) -> None:
+        """Drop the result."""
+        self.result = self.result_inputs = self.display = None
+        self.evaluation = self.summary = self._reference = None
+        self.resultChanged.emit()
+        self.displayChanged.emit()
+
+    # ------------------------------------------------------------------ ulim, reference, view
+
+    @property
+    def has_uncertainty(self) -> bool:
+        """Whether the result can be re-thresholded (U-Net with cached predictions)."""
+        return self.result is not None and self.result.displacement.predictions is not None
+
+    def set_ulim(self, ulim: float) -> None:
+        """Uncertainty limit in metres; re-thresholds the result at once (no network)."""
+        ulim = check_ulim(ulim)
+        if ulim == self.ulim:
+            return
+        self.ulim = ulim
+        self._set_dirty()
+        if self.result is not None:
+            self._rethreshold()
+        else:
+            self.displayChanged.emit()
+
+    def _rethreshold(self) -> None:
+        base = self.result.displacement
+        self.display = rethreshold(base, self.ulim) if base.predictions is not None else base
+        self._evaluate()
+
+    def _evaluate(self) -> None:
+        d = self.display
+        self.summary = summarize(d.dz, d.determined, d.status)
+        self.evaluation = evaluate(d, self._reference) if self._reference is not None else None
+        self.displayChanged.emit()
+
+    def set_reference(self, spec: str) -> bool:
+        """``"none"``, ``"zero"`` (stable area) or a reference CSV or raster path."""
+        spec = str(spec)
+        if spec == self.reference_spec:
+            return True
+        previous = self.reference_spec
+        self.reference_spec = spec
+        if self.result is not None and not self._load_reference():
+            self.reference_spec = previous
+            self._load_reference()
+            self.settingsChanged.emit()
+            return False
+        self._set_dirty()
+        if self.result is not None:
+            self._evaluate()
+        self.comparisonChanged.emit()
+        return True
+
+    def _reference_for(self, nodes: NodeGrid) -> Reference | None:
+        if self.reference_spec == REFERENCE_NONE:
+            return None
+        return load_reference(self.reference_spec, nodes, self.result.crs if self.result
+                              else self.working_crs)
+
+    def _load_reference(self) -> bool:
+        try:
+            self._reference = self._reference_for(self.result.displacement.nodes)
+        except SubsidenceError as exc:
+            self._reference = None
+            self._fail("The reference cannot be used", exc)
+            return False
+        return True
+
+    def set_colour_by(self, mode: str) -> None:
+        """Map colouring, one of :data:`app.gui.nodeview.COLOUR_MODES`."""
+        if mode not in COLOUR_MODES:
+            raise ValueError(f"colour mode must be one of {COLOUR_MODES}, got {mode!r}")
+        if mode != self.colour_by:
+            self.colour_by = mode
+            self._set_dirty()
+            self.displayChanged.emit()
+
+    def node_view(self) -> NodeView | None:
+        """What the map draws for the nodes now."""
+        if self.display is not None and not self.result_stale:
+            return result_view(self.display, self.evaluation, self.colour_by)
+        if self.nodes is not None:
+            return planned(self.nodes.x, self.nodes.y)
+        return None
+
+    def node_details(self, i: int) -> str:
+        """One node of the shown result as a line of text (``z1``, ``z2``, ``dz``, …)."""
+        d = self.display
+        if d is None or self.result_stale or not 0 <= i < len(d.nodes):
+            if self.nodes is not None and 0 <= i < len(self.nodes):
+                return f"node {self.nodes.ids[i]} at {self.nodes.x[i]:.2f}, {self.nodes.y[i]:.2f}"
+            return ""
+
+        def cm(v):
+            return "–" if not math.isfinite(v) else f"{v * 100:.1f} cm"
+
+        def m(v):
+            return "–" if not math.isfinite(v) else f"{v:.3f} m"
+
+        u = node_uncertainty(d)[i]
+        text = (f"node {d.nodes.ids[i]}: z1 {m(d.z1[i])}, z2 {m(d.z2[i])}, dz {cm(d.dz[i])}, "
+                f"u {cm(u)}, cells {d.cells1[i]}/{d.cells2[i]} of 400, used "
+                f"{d.used1[i]}/{d.used2[i]}, {d.status[i]}")
+        if self.evaluation is not None:
+            text += f", error {cm(self.evaluation.error[i])}"
+        return text
+
+    # ------------------------------------------------------------------ comparison
+
+    def add_variant(self) -> None:
+        """Keep the shown result at the current ``ulim`` as a variant for the comparison."""
+        if self.display is None:
+            return
+        self._variants[default_label(self.display.method, self.display.ulim)] = self.display
+        self.comparisonChanged.emit()
+
+    def clear_variants(self) -> None:
+        """Forget the compared variants."""
+        self._variants.clear()
+        self.comparisonChanged.emit()
+
+    def comparison(self) -> list[Variant]:
+        """Variants ranked by TOPSIS against the reference (empty without one)."""
+        if self.reference_spec == REFERENCE_NONE or not self._variants:
+            return []
+        rows = []
+        try:
+            for label, d in self._variants.items():
+                rows.append(Variant(label, evaluate(d, self._reference_for(d.nodes)).metrics))
+        except SubsidenceError as exc:
+            self.notice.emit(f"Comparison unavailable: {exc}")
+            return []
+        return rank_variants(rows) if len(rows) > 1 else rows
+
+    @property
+    def variant_count(self) -> int:
+        """Number of variants kept for the comparison."""
+        return len(self._variants)
+
+    # ------------------------------------------------------------------ exports
+
+    def existing_outputs(self, folder: str | Path) -> list[str]:
+        """Names of the result exports that already exist in ``folder``."""
+        from core.export import OUTPUT_NAMES
+
+        return [n for n in OUTPUT_NAMES if (Path(folder) / n).exists()]
+
+    def _export_record(self) -> dict:
+        d = self.display
+        record = dict(self.result.record)
+        record["parameters"] = {**record.get("parameters", {}),
+                                **({"ulim": d.ulim} if d.ulim is not None else {})}
+        record["summary"] = d.summary()
+        record["reference"] = self.reference_spec
+        if self.evaluation is not None:
+            record["evaluation"] = self.evaluation.metrics.to_dict()
+        return record
+
+    def export_results(self, folder: str | Path, overwrite: bool = False) -> list[Path]:
+        """Write the shown result's CSV, GeoTIFF and run record (atomic)."""
+        from core.export import write_outputs
+
+        if self.display is None:
+            self.notice.emit("There is no result to export")
+            return []
+        try:
+            written = write_outputs(Path(folder), self.display, self.result.crs,
+                                    self._export_record(), overwrite=overwrite)
+        except SubsidenceError as exc:
+            self._fail("The results cannot be exported", exc)
+            return []
+        self.notice.emit(f"Exported {', '.join(p.name for p in written)} to {folder}")
+        return written
+
+    def export_map(self, path: str | Path, image: QImage, overwrite: bool = False) -> bool:
+        """Save a rendered map image as PNG (atomic)."""
+        from core.export import write_atomically
+
+        def write(p: Path) -> None:
+            if not image.save(str(p), "PNG"):
+                raise OutputError(f"{path}: the map image cannot be encoded as PNG")
+
+        path = Path(path)
+        try:
+            write_atomically(path.parent, {path.name: write}, overwrite)
+        except SubsidenceError as exc:
+            self._fail("The map cannot be exported", exc)
+            return False
+        self.notice.emit(f"Map saved as {path}")
+        return True
+
+    def statistics_rows(self) -> list[tuple[str, str, str]]:
+        """The statistics panel's figures as ``(quantity, value, unit)`` rows."""
+        rows: list[tuple[str, str, str]] = []
+        d = self.display
+        if d is None:
+            return rows
+
+        def num(v, scale=1.0, decimals=2):
+            return "" if v is None or not math.isfinite(v) else f"{v * scale:.{decimals}f}"
+
+        rows.append(("method", d.method, ""))
+        if d.ulim is not None:
+            rows.append(("ulim", num(d.ulim, 100, 1), "cm"))
+        rows.append(("nodes", str(len(d.nodes)), ""))
+        for word, count in sorted(self.summary.status_counts.items()):
+            rows.append((f"nodes {word}", str(count), ""))
+        s = self.summary
+        rows += [("dz mean", num(s.mean, 100), "cm"), ("dz median", num(s.median, 100), "cm"),
+                 ("dz std", num(s.std, 100), "cm"), ("dz min", num(s.minimum, 100), "cm"),
+                 ("dz max", num(s.maximum, 100), "cm")]
+        if self.evaluation is not None:
+            mt = self.evaluation.metrics
+            rows += [("reference", self.reference_spec, ""),
+                     ("RMSE", num(mt.rmse_m, 100), "cm"),
+                     ("determined", num(mt.determined_pct, 1, 1), "%"),
+                     ("outliers", num(mt.outliers_pct, 1, 1), "%"),
+                     ("mean error", num(mt.mean_error_m, 100), "cm"),
+                     ("NMAD", num(mt.nmad_m, 100), "cm")]
+            names = ("<= 15 cm", "15-30 cm", "30-45 cm", "> 45 cm")
+            for name, count in zip(names, mt.class_counts):
+                rows.append((f"error {name}", str(count), "nodes"))
+        return rows
+
+    def export_statistics(self, path: str | Path, overwrite: bool = False) -> bool:
+        """Write :meth:`statistics_rows` as CSV (atomic)."""
+        from core.export import write_atomically
+
+        if self.display is None:
+            self.notice.emit("There are no statistics to export")
+            return False
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        writer.writerow(("quantity", "value", "unit"))
+        writer.writerows(self.statistics_rows())
+        text = buf.getvalue()
+        path = Path(path)
+        try:
+            write_atomically(path.parent, {
+                path.name: lambda p: p.write_text(text, encoding="utf-8")}, overwrite)
+        except SubsidenceError as exc:
+            self._fail("The statistics cannot be exported", exc)
+            return False
+        self.notice.emit(f"Statistics saved as {path}")
+        return True
+
+    # ------------------------------------------------------------------ projects
+
+    def project_state(self) -> projectfile.Project:
+        """The current setup as a :class:`~app.gui.project.Project`."""
+        e1, e2 = self._epochs[1], self._epochs[2]
+        return projectfile.Project(
+            epoch1=str(e1.path) if e1 else None, epoch2=str(e2.path) if e2 else None,
+            region_wkt=self.region.geometry.wkt if self.region else None,
+            region_source=self.region_source, spacing=self.spacing,
+            origin=list(self.origin) if self.origin else None, method=self.method,
+            model=str(self.model) if self.model else None, ulim_cm=self.ulim * 100,
+            reference=self.reference_spec, colour_by=self.colour_by)
+
+    def save_project(self, path: str | Path) -> None:
+        """Save the project, and the result beside it, atomically in the background."""
+        from core.export import write_atomically
+        from core.session import result_writer
+
+        path = Path(path)
+        if not path.name.endswith(projectfile.SUFFIX):
+            path = path.with_name(path.name + projectfile.SUFFIX)
+        state = self.project_state()
+        writers = {}
+        if self.result is not None:
+            state.result = projectfile.result_name(path)
+            state.result_inputs = self.result_inputs
+            writers[state.result] = result_writer(self.result)
+        writers[path.name] = lambda p: projectfile.write_project(p, state, path)
+
+        def job(progress, cancelled):
+            progress(0.0, f"Saving {path.name}")
+            write_atomically(path.parent, writers, overwrite=True)
+            progress(1.0, f"Saved {path.name}")
+            return path
+
+        self._save_job.start(job)
+
+    def _on_saved(self, path: Path) -> None:
+        self.project_path = path
+        self._set_dirty(False)
+        self.projectPathChanged.emit()
+        self.notice.emit(f"Project saved as {path}")
+        self.projectSaved.emit(str(path))
+
+    @property
+    def busy_saving(self) -> bool:
+        """Whether a project save is still being written."""
+        return self._save_job.busy
+
+    def new_project(self) -> None:
+        """Start over with nothing open."""
+        for job in self.jobs:
+            job.cancel()
+        self._epochs = {1: None, 2: None}
+        self.region = self.region_source = None
+        self.spacing, self.origin, self.method, self.model = DEFAULT_SPACING, None, "unet", None
+        self.ulim, self.reference_spec, self.colour_by = DEFAULT_ULIM, REFERENCE_NONE, "auto"
+        self._variants.clear()
+        self.project_path = None
+        for i in (1, 2):
+            self.epochChanged.emit(i)
+            self.previewChanged.emit(i)
+        self.terrainChanged.emit()
+        self._reconcile()
+        self.regionChanged.emit()
+        self._update_nodes()
+        self.clear_result()
+        self.settingsChanged.emit()
+        self.comparisonChanged.emit()
+        self.projectPathChanged.emit()
+        self._set_dirty(False)
+
+    def open_project(self, path: str | Path) -> bool:
+        """Open a project file; its saved result is loaded in the background if still valid."""
+        path = Path(path)
+        try:
+            state = projectfile.read_project(path)
+        except SubsidenceError as exc:
+            self._fail("The project cannot be opened", exc)
+            return False
+        self.new_project()
+        missing = []
+        for i, p in ((1, state.epoch1), (2, state.epoch2)):
+            if p is None:
+                continue
+            if not Path(p).exists():
+                missing.append(p)
+            else:
+                self.open_epoch(i, p)
+        if missing:
+            self.error.emit("Some project files are missing",
+                            "These files of the project cannot be found:\n"
+                            + "\n".join(missing))
+        self.spacing = state.spacing
+        self.origin = tuple(state.origin) if state.origin else None
+        self.method = state.method if state.method in METHODS else "unet"
+        self.model = Path(state.model) if state.model else None
+        try:
+            self.ulim = check_ulim(state.ulim_cm / 100)
+        except SubsidenceError:
+            self.ulim = DEFAULT_ULIM
+        self.reference_spec = state.reference or REFERENCE_NONE
+        self.colour_by = state.colour_by if state.colour_by in COLOUR_MODES else "auto"
+        if state.region_wkt:
+            try:
+                self._set_region(read_region(state.region_wkt, self.working_crs),
+                                 state.region_source or "project")
+            except SubsidenceError as exc:
+                self._fail("The project's region cannot be used", exc)
+        self.settingsChanged.emit()
+        self.project_path = path
+        self.projectPathChanged.emit()
+        if state.result:
+            self._open_saved_result(path.parent / state.result, state.result_inputs)
+        self._set_dirty(False)
+        return True
+
+    def _open_saved_result(self, result_path: Path, inputs: dict | None) -> None:
+        if inputs != self.inputs():
+            self.notice.emit("The saved result no longer matches its inputs; run again to "
+                             "see a result")
+            return
+        if not result_path.exists():
+            self.notice.emit(f"The saved result {result_path.name} is missing; run again")
+            return
+
+        def job(progress, cancelled):
+            from core.session import load_result
+
+            progress(0.0, f"Loading {result_path.name}")
+            return load_result(result_path), inputs
+
+        self._load_job.start(job)
+
+    def _on_result_loaded(self, loaded) -> None:
+        result, inputs = loaded
+        dirty = self.dirty
+        self.set_result(result, inputs)
+        self.add_variant()
+        self._set_dirty(dirty)
+        self.notice.emit("Saved result loaded")
+
+    # ------------------------------------------------------------------ demo
+
+    def load_demo(self, folder: str | Path) -> None:
+        """Write the synthetic demo scene into ``folder`` (in the background) and open it."""
+        folder = Path(folder)
+
+        def job(progress, cancelled):
+            from core.synthetic import SceneSpec, write_scene
+
+            progress(0.0, "Writing the synthetic demo scene")
+            return write_scene(folder, SceneSpec())
+
+        self._demo_job.start(job)
+
+    def _on_demo_written(self, paths: dict) -> None:
+        from core.pipeline import DEFAULT_MODEL
+
+        if self.open_epoch(1, paths["epoch1"]) and self.open_epoch(2, paths["epoch2"]):
+            self.load_region(paths["region"])
+            if self.model is None and not DEFAULT_MODEL.exists():
+                self.method = "none"
+                self.settingsChanged.emit()
+                self._after_input_change()
+            self.notice.emit(f"Demo scene opened from {paths['epoch1'].parent}")
+
+    def busy_jobs(self) -> list[str]:
+        """Names of the jobs still running."""
+        return [job.name for job in self.jobs if job.busy]
+

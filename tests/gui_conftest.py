@@ -1,0 +1,105 @@
+"""Fixtures shared by the GUI tests: an offscreen Qt, recorded dialogs, a window.
+
+Imported by the ``test_gui_*`` modules (``from gui_conftest import ...``), so
+the GUI's fixtures stay out of the engine tests' ``conftest.py``. Message
+boxes never open: :class:`Dialogs` records them and answers questions from a
+queue (``No`` / ``Discard`` when the queue is empty), and file dialogs are
+answered the same way.
+"""
+
+import os
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+import pytest  # noqa: E402
+from PySide6.QtCore import QSettings  # noqa: E402
+from PySide6.QtWidgets import QFileDialog, QMessageBox  # noqa: E402
+
+Button = QMessageBox.StandardButton
+
+
+class Dialogs:
+    """Message boxes and file dialogs shown during a test, with scripted answers.
+
+    Attributes
+    ----------
+    shown : list of (kind, title, text)
+        Every message box, in order (``kind`` is ``critical``, ``question`` or ``crash``).
+    answers : list of QMessageBox.StandardButton
+        Answers to the next questions.
+    files : list of str
+        Answers to the next file dialogs.
+    """
+
+    def __init__(self) -> None:
+        self.shown: list[tuple[str, str, str]] = []
+        self.answers: list = []
+        self.files: list[str] = []
+
+    def kinds(self, kind: str) -> list[tuple[str, str]]:
+        """``(title, text)`` of the boxes of one kind."""
+        return [(t, x) for k, t, x in self.shown if k == kind]
+
+    def critical(self, parent, title, text, *args, **kwargs):
+        self.shown.append(("critical", title, text))
+        return Button.Ok
+
+    def question(self, parent, title, text, buttons=None, default=None):
+        self.shown.append(("question", title, text))
+        if self.answers:
+            return self.answers.pop(0)
+        return Button.Discard if buttons is not None and buttons & Button.Discard else Button.No
+
+    def exec_box(self, box):
+        self.shown.append(("crash", box.windowTitle(), box.text() + "\n" + box.detailedText()))
+        return Button.Ok
+
+    def file(self, *args, **kwargs):
+        path = self.files.pop(0) if self.files else ""
+        return path, ""
+
+    def folder(self, *args, **kwargs):
+        return self.files.pop(0) if self.files else ""
+
+
+@pytest.fixture
+def dialogs(monkeypatch):
+    """Record message boxes and answer file dialogs instead of showing them."""
+    rec = Dialogs()
+    monkeypatch.setattr(QMessageBox, "critical", rec.critical)
+    monkeypatch.setattr(QMessageBox, "question", rec.question)
+    monkeypatch.setattr(QMessageBox, "exec", lambda box: rec.exec_box(box))
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", rec.file)
+    monkeypatch.setattr(QFileDialog, "getSaveFileName", rec.file)
+    monkeypatch.setattr(QFileDialog, "getExistingDirectory", rec.folder)
+    return rec
+
+
+@pytest.fixture
+def settings(tmp_path):
+    """QSettings in a scratch INI file, so tests never touch the user's settings."""
+    return QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
+
+
+def make_window(qtbot, settings):
+    """A main window registered with ``qtbot``; call ``vm.shutdown()`` when done."""
+    from app.gui.mainwindow import MainWindow
+
+    window = MainWindow(settings=settings)
+    qtbot.addWidget(window)
+    window.show()
+    return window
+
+
+@pytest.fixture
+def window(qtbot, settings, dialogs):
+    """A shown main window whose jobs are stopped at teardown."""
+    w = make_window(qtbot, settings)
+    yield w
+    w.vm.shutdown()
+
+
+def wait_previews(qtbot, vm, timeout=20_000):
+    """Wait until every opened epoch has its terrain preview."""
+    qtbot.waitUntil(lambda: all(vm.epoch(i) is None or vm.epoch(i).preview is not None
+                                for i in (1, 2)), timeout=timeout)

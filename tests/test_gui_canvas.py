@@ -1,0 +1,141 @@
+"""The map canvas: drawing and editing the polygon with the mouse, picking nodes, the bars.
+
+A bare canvas on a 100 m × 100 m view (no engine): clicks are sent at the
+pixels of known map coordinates.
+"""
+
+import numpy as np
+import pytest
+import gui_conftest  # noqa: F401  (offscreen Qt)
+from PySide6.QtCore import QPoint, QPointF, Qt
+
+from app.gui.canvas import MapCanvas, configure_pyqtgraph, nice_length
+from app.gui.nodeview import NodeView, planned
+
+X0, Y0 = 500_000.0, 300_000.0
+
+
+@pytest.fixture
+def canvas(qtbot):
+    configure_pyqtgraph()
+    c = MapCanvas()
+    qtbot.addWidget(c)
+    c.resize(600, 600)
+    c.show()
+    qtbot.waitExposed(c)
+    c.zoom_to((X0, Y0, X0 + 100, Y0 + 100))
+    qtbot.wait(20)
+    return c
+
+
+def _pixel(canvas, x, y) -> QPoint:
+    scene = canvas.getPlotItem().vb.mapViewToScene(QPointF(x, y))
+    return canvas.mapFromScene(scene)
+
+
+def test_click_vertices_and_double_click_to_close(qtbot, canvas):
+    drawn = []
+    canvas.polygonDrawn.connect(drawn.append)
+    canvas.start_drawing()
+    corners = [(X0 + 20, Y0 + 20), (X0 + 80, Y0 + 20), (X0 + 80, Y0 + 70), (X0 + 20, Y0 + 70)]
+    for x, y in corners[:-1]:
+        qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton, pos=_pixel(canvas, x, y))
+        qtbot.wait(300)          # longer than a double-click interval
+    last = _pixel(canvas, *corners[-1])
+    # What a real double-click sends: press, release, double-click, release.
+    qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton, pos=last)
+    qtbot.mouseDClick(canvas.viewport(), Qt.MouseButton.LeftButton, pos=last)
+    qtbot.mouseRelease(canvas.viewport(), Qt.MouseButton.LeftButton, pos=last)
+    assert len(drawn) == 1 and not canvas.drawing
+    np.testing.assert_allclose(drawn[0], corners, atol=0.5)     # within a pixel or so
+
+
+def test_escape_cancels_drawing(qtbot, canvas):
+    drawn = []
+    canvas.polygonDrawn.connect(drawn.append)
+    canvas.start_drawing()
+    qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton,
+                     pos=_pixel(canvas, X0 + 10, Y0 + 10))
+    qtbot.keyClick(canvas, Qt.Key.Key_Escape)
+    assert not canvas.drawing and drawn == []
+
+
+def test_dragging_a_vertex_edits_the_polygon(qtbot, canvas):
+    edits = []
+    canvas.polygonEdited.connect(edits.append)
+    square = [(X0 + 20, Y0 + 20), (X0 + 80, Y0 + 20), (X0 + 80, Y0 + 80), (X0 + 20, Y0 + 80)]
+    canvas.set_region(square, [])
+    start, end = _pixel(canvas, X0 + 80, Y0 + 80), _pixel(canvas, X0 + 90, Y0 + 90)
+    qtbot.mousePress(canvas.viewport(), Qt.MouseButton.LeftButton, pos=start)
+    for k in range(1, 6):
+        step = start + (end - start) * (k / 5)
+        qtbot.mouseMove(canvas.viewport(), pos=step)
+        qtbot.wait(10)
+    qtbot.mouseRelease(canvas.viewport(), Qt.MouseButton.LeftButton, pos=end)
+    qtbot.waitUntil(lambda: edits != [])
+    moved = edits[-1]
+    np.testing.assert_allclose(moved[2], (X0 + 90, Y0 + 90), atol=0.5)
+    np.testing.assert_allclose(moved[0], square[0])
+    # the same vertices coming back from the view model do not rebuild the handles
+    roi = canvas._roi
+    canvas.set_region(moved, [])
+    assert canvas._roi is roi
+
+
+def test_adding_a_vertex_on_an_edge(qtbot, canvas):
+    square = [(X0 + 20, Y0 + 20), (X0 + 80, Y0 + 20), (X0 + 80, Y0 + 80), (X0 + 20, Y0 + 80)]
+    canvas.set_region(square, [])
+    edits = []
+    canvas.polygonEdited.connect(edits.append)
+    qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton,
+                     pos=_pixel(canvas, X0 + 50, Y0 + 20))
+    qtbot.waitUntil(lambda: edits != [])
+    assert len(edits[-1]) == 5
+
+
+def test_nodes_are_picked_near_the_cursor(canvas):
+    x = np.array([X0 + 10, X0 + 50])
+    y = np.array([Y0 + 10, Y0 + 50])
+    canvas.show_nodes(planned(x, y))
+    assert canvas.node_at(X0 + 50.3, Y0 + 49.8) == 1
+    assert canvas.node_at(X0 + 30, Y0 + 30) == -1
+
+
+def test_error_classes_fill_the_legend_and_undetermined_are_hollow(canvas):
+    x = X0 + np.arange(6.0) * 10
+    view = NodeView(x, np.full(6, Y0 + 50), "error", np.array([1, 1, 1, 1, 1, 0], bool),
+                    classes=np.array([0, 0, 1, 2, 3, -1]), class_counts=(2, 1, 1, 1),
+                    title="Error")
+    canvas.show_nodes(view)
+    assert canvas.legend_texts() == ["≤ 15 cm: 2", "15–30 cm: 1", "30–45 cm: 1", "> 45 cm: 1",
+                                     "undetermined: 1"]
+    counts = [len(item.data) for item in canvas.nodes._items[:4]]
+    assert counts == [2, 1, 1, 1] and len(canvas.nodes._hollow.data) == 1
+
+
+def test_displacement_shows_a_colour_bar_in_cm(canvas):
+    x = X0 + np.arange(3.0) * 10
+    view = NodeView(x, np.full(3, Y0), "displacement", np.ones(3, bool),
+                    values=np.array([-0.5, 0.0, 0.5]), levels=(-0.5, 0.5), title="dz [cm]")
+    canvas.show_nodes(view)
+    assert canvas._colour_bar.isVisible() and canvas.legend_texts() == []
+    assert canvas._colour_bar.levels() == (-50.0, 50.0)
+
+
+def test_scale_bar_keeps_a_round_length(qtbot, canvas):
+    assert canvas._scale_bar.size == 20.0          # a fifth of ~108 m
+    canvas.zoom_to((X0, Y0, X0 + 1000, Y0 + 1000))
+    qtbot.wait(20)
+    assert canvas._scale_bar.size == 200.0 and canvas._scale_bar.text.toPlainText() == "200 m"
+
+
+@pytest.mark.parametrize("target, length", [(0.7, 0.5), (1, 1), (3.2, 2), (9.9, 5), (47, 20),
+                                            (120, 100)])
+def test_nice_length(target, length):
+    assert nice_length(target) == pytest.approx(length)
+
+
+def test_equal_aspect_and_north_up(canvas):
+    vb = canvas.getPlotItem().vb
+    assert vb.state["aspectLocked"] == 1.0
+    assert not vb.state["yInverted"]

@@ -1,0 +1,153 @@
+"""The one worker pattern: threads, cancellation, stale results, and a live event loop."""
+
+import threading
+import time
+
+from gui_conftest import dialogs, settings, wait_previews, window  # noqa: F401
+from PySide6.QtCore import QTimer
+
+from app.gui.worker import JobRunner
+from conftest import BARE
+from core.errors import ParameterError
+
+
+def _until_cancelled(progress, cancelled):
+    """A job that reports progress until it is asked to stop."""
+    from core.errors import CancelledError
+
+    for k in range(2000):
+        progress(k / 2000, "working")
+        if cancelled():
+            raise CancelledError("stopped")
+        time.sleep(0.005)
+    return "not cancelled"
+
+
+def test_result_arrives_in_the_gui_thread(qtbot):
+    runner = JobRunner("t")
+    seen = {}
+
+    def job(progress, cancelled):
+        seen["thread"] = threading.current_thread()
+        progress(0.5, "half")
+        return 42
+
+    with qtbot.waitSignal(runner.finished, timeout=5000) as blocker:
+        runner.start(job)
+    assert blocker.args == [42]
+    assert seen["thread"] is not threading.main_thread()
+    assert not runner.busy
+    assert runner.shutdown()
+
+
+def test_cancel_gives_cancelled_and_no_result(qtbot):
+    runner = JobRunner("t")
+    results = []
+    runner.finished.connect(results.append)
+    with qtbot.waitSignal(runner.progress, timeout=5000):
+        runner.start(_until_cancelled)
+    with qtbot.waitSignal(runner.cancelled, timeout=5000):
+        runner.cancel()
+    qtbot.wait(50)
+    assert results == [] and not runner.busy
+    assert runner.shutdown()
+
+
+def test_a_new_job_cancels_the_old_one_and_its_result_never_arrives(qtbot):
+    runner = JobRunner("t")
+    results, cancels = [], []
+    runner.finished.connect(results.append)
+    runner.cancelled.connect(lambda: cancels.append(1))
+    release = threading.Event()
+
+    def slow(progress, cancelled):
+        release.wait(5)            # finishes *after* being superseded, ignoring the cancel
+        return "stale"
+
+    runner.start(slow)
+    with qtbot.waitSignal(runner.finished, timeout=5000) as blocker:
+        runner.start(lambda progress, cancelled: "fresh")
+    release.set()
+    qtbot.wait(100)
+    assert blocker.args == ["fresh"] and results == ["fresh"] and cancels == []
+    assert runner.shutdown()
+
+
+def test_engine_errors_fail_and_bugs_crash(qtbot):
+    runner = JobRunner("t")
+
+    def bad_parameter(progress, cancelled):
+        raise ParameterError("spacing must be positive, got -1")
+
+    with qtbot.waitSignal(runner.failed, timeout=5000) as blocker:
+        runner.start(bad_parameter)
+    assert blocker.args == ["spacing must be positive, got -1"]
+
+    def bug(progress, cancelled):
+        return 1 / 0
+
+    with qtbot.waitSignal(runner.crashed, timeout=5000) as blocker:
+        runner.start(bug)
+    assert "ZeroDivisionError" in blocker.args[0]
+    assert runner.shutdown()
+
+
+def test_cancel_mid_run_in_the_window(qtbot, window, bare_pair):
+    """A real run cancelled at its first progress report: cancelled fires, no result."""
+    vm = window.vm
+    vm.set_method("none")
+    window.open_epoch(1, bare_pair["epoch1"])
+    window.open_epoch(2, bare_pair["epoch2"])
+    vm.set_region_vertices([(BARE.origin[0], BARE.origin[1]),
+                            (BARE.origin[0] + 20, BARE.origin[1]),
+                            (BARE.origin[0] + 20, BARE.origin[1] + 20)])
+    results = []
+    vm.run_job.finished.connect(results.append)
+    vm.run_job.progress.connect(lambda f, m: vm.cancel_run())
+    with qtbot.waitSignal(vm.run_job.cancelled, timeout=30_000):
+        assert vm.start_run()
+    qtbot.wait(300)
+    assert results == [] and vm.result is None and vm.display is None
+    assert not vm.run_job.busy and not window.run_panel.cancel_button.isEnabled()
+
+
+def test_event_loop_is_never_blocked_during_a_run(qtbot, window, bare_pair, zero_model):
+    """A 5 ms heartbeat keeps beating, at most 100 ms apart, through a whole U-Net run.
+
+    The machine is shared, so another process can starve us for a moment: the
+    best of three runs counts. A blocking call in the GUI thread would show in
+    every run.
+    """
+    vm = window.vm
+    window.open_epoch(1, bare_pair["epoch1"])
+    window.open_epoch(2, bare_pair["epoch2"])
+    wait_previews(qtbot, vm)
+    x0, y0 = BARE.origin
+    vm.set_region_vertices([(x0, y0), (x0 + 20, y0), (x0 + 20, y0 + 20), (x0, y0 + 20)])
+    vm.set_spacing(5.0)
+    vm.set_model(zero_model)
+    beats = []
+    timer = QTimer(interval=5)
+    timer.timeout.connect(lambda: beats.append(time.perf_counter()))
+    worst = []
+    for _ in range(3):
+        beats.clear()
+        timer.start()
+        with qtbot.waitSignal(vm.run_job.finished, timeout=60_000):
+            vm.start_run()
+        qtbot.wait(50)            # the result is drawn in the next pass of the loop
+        timer.stop()
+        assert len(beats) > 20
+        worst.append(max(b - a for a, b in zip(beats, beats[1:])))
+        if worst[-1] < 0.100:
+            break
+    print(f"max event-loop gap per run: {', '.join(f'{g * 1000:.0f} ms' for g in worst)}")
+    assert min(worst) < 0.100, f"event loop blocked for {min(worst) * 1000:.0f} ms"
+
+
+def test_shutdown_waits_for_running_threads(qtbot):
+    runners = [JobRunner(f"t{i}") for i in range(3)]
+    for r in runners:
+        r.start(_until_cancelled)
+    assert all(r.shutdown(5000) for r in runners)
+    assert not any(r.busy for r in runners)
