@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--model", type=Path, help="U-Net checkpoint (default: the shipped model)")
     run.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
     run.add_argument("--batch-size", type=int, default=32, help="patches per forward pass")
+    run.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                     help="network arithmetic; bf16 is faster on AMX CPUs and recent GPUs")
     run.add_argument("--crs", help="CRS of epochs whose files carry none, e.g. EPSG:2180")
     run.add_argument("--region-crs", help="CRS of the region polygon if its file has none")
     run.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -121,7 +123,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = PipelineConfig(method=args.method, ulim=args.ulim, node_spacing=args.spacing,
                             node_origin=tuple(args.origin), device=args.device,
-                            batch_size=args.batch_size)
+                            batch_size=args.batch_size, precision=args.precision)
     check_outputs(args.out, args.overwrite)
     if args.demo:
         if args.epoch1 or args.epoch2 or args.region:

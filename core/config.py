@@ -15,6 +15,8 @@ from core.errors import ParameterError
 
 #: Methods that :func:`core.pipeline.run` knows.
 METHODS = ("unet", "none")
+#: Arithmetic choices of network inference.
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,9 @@ class PipelineConfig:
         Points read per chunk when streaming LAS/LAZ.
     device : str
         ``"auto"`` (cuda, then mps, then cpu) or a torch device string.
+    precision : str
+        Arithmetic of network inference: ``"fp32"``, or ``"bf16"`` (autocast;
+        2-4x faster on CPUs with AMX and on recent GPUs).
     """
 
     cell_size: float = 0.05
@@ -79,6 +84,7 @@ class PipelineConfig:
     batch_size: int = 32
     chunk_points: int = 1_000_000
     device: str = "auto"
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         positive = ("cell_size", "sparse_cell", "opening_radius", "slope_thresh",
@@ -102,6 +108,9 @@ class PipelineConfig:
         if not 0 < self.max_empty_fraction <= 1:
             raise ParameterError(
                 f"max_empty_fraction must be in (0, 1], got {self.max_empty_fraction!r}")
+        if self.precision not in PRECISIONS:
+            raise ParameterError(
+                f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.method not in METHODS:
             raise ParameterError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         ratio = self.sparse_cell / self.cell_size

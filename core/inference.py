@@ -48,6 +48,7 @@ def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray
     progress = progress or Progress()
     if device is None:
         device = next(model.parameters()).device
+    device = torch.device(device)
     n = len(squares.row)
     cells = config.output_cells ** 2
     correction = np.full((n, cells), np.nan, dtype=np.float32)
@@ -57,13 +58,15 @@ def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray
         raise ParameterError(
             f"{int((~squares.fits[todo]).sum())} of the requested node patches do not lie on "
             f"the {hdgauss.shape[0]} x {hdgauss.shape[1]} raster")
-    with torch.inference_mode():
+    bf16 = config.precision == "bf16"
+    with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
         for start in range(0, todo.size, config.batch_size):
             batch = todo[start:start + config.batch_size]
             rows, cols = squares.window_index(config.patch_cells, batch)
             patches = hdgauss[rows, cols]
             x = torch.from_numpy(np.ascontiguousarray(patches[:, None], dtype=np.float32))
-            y = model(x.to(device)).float().cpu().numpy()
+            x = x.to(device, memory_format=torch.channels_last)
+            y = model(x).float().cpu().numpy()
             correction[batch] = y[:, 0].reshape(batch.size, cells)
             log_variance[batch] = y[:, 1].reshape(batch.size, cells)
             progress.step((start + batch.size) / todo.size,

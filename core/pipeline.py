@@ -177,6 +177,8 @@ def _load_model(path: Path | None, config: PipelineConfig):
     device = network.select_device(config.device)
     loaded = network.load_checkpoint(path, device=device,
                                      expect=network.expected_convention(config))
+    # channels_last lets oneDNN pick its fastest convolution kernels.
+    loaded.model.to(memory_format=network.torch.channels_last)
     return loaded, device
 
 

@@ -101,3 +101,11 @@ def test_region_larger_than_the_data(bare_pair, zero_model):
     np.testing.assert_allclose(d.dz[d.determined], -0.30, atol=1e-6)
     xmax = res.record["grid"]["bounds"][2]
     assert xmax <= x0 + 20 + BARE.margin + 10 + 1      # data edge + margin, whole metres
+
+
+def test_bf16_inference_matches_fp32_on_a_constant_model(bare_pair, zero_model):
+    runs = [run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"],
+                PipelineConfig(method="unet", precision=p), model=zero_model).displacement
+            for p in ("fp32", "bf16")]
+    np.testing.assert_allclose(runs[1].dz, runs[0].dz, atol=1e-6)
+    np.testing.assert_allclose(runs[1].u1, runs[0].u1, rtol=0.01)
