@@ -1,0 +1,107 @@
+"""Tests of core.csf: the CSF ground filter of the paper's comparison (2.2)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from core.csf import CSFParams, cloth_nodes, csf_ground
+from core.errors import CancelledError, ParameterError
+from core.progress import Progress
+
+pytest.importorskip("CSF")
+
+
+@pytest.fixture(scope="module")
+def box_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """40 m x 40 m of flat ground (z = 0, 1 cm noise, 5 points/m^2, seed 0) with a
+    10 m x 10 m box 3 m tall in the middle whose footprint holds only roof points.
+
+    Returns ``(x, y, z, is_box)``.
+    """
+    rng = np.random.default_rng(0)
+    n = 8000
+    x, y = rng.uniform(0, 40, n), rng.uniform(0, 40, n)
+    is_box = (np.abs(x - 20) < 5) & (np.abs(y - 20) < 5)
+    z = np.where(is_box, 3.0, 0.0) + rng.normal(0, 0.01, n)
+    return x, y, z, is_box
+
+
+@pytest.mark.parametrize("rigidness", [1, 2, 3])
+def test_flat_ground_and_box(box_scene, rigidness):
+    x, y, z, is_box = box_scene
+    ground = csf_ground(x, y, z, CSFParams(rigidness=rigidness))
+    assert ground[~is_box].mean() >= 0.95
+    assert (~ground[is_box]).mean() >= 0.95
+
+
+def test_large_projected_coordinates_give_the_same_result(box_scene):
+    x, y, z, _ = box_scene
+    near = csf_ground(x, y, z)
+    far = csf_ground(x + 500_000.0, y + 5_600_000.0, z + 250.0)
+    # Not bit-equal: the package's OpenMP threads vary results by a few points.
+    assert np.mean(near == far) > 0.999
+
+
+def test_nothing_lands_in_the_working_directory(box_scene, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    x, y, z, _ = box_scene
+    csf_ground(x, y, z)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_native_console_output_goes_to_the_log(box_scene, capfd, caplog):
+    x, y, z, _ = box_scene
+    with caplog.at_level(logging.DEBUG, logger="core.csf"):
+        csf_ground(x, y, z)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+    assert any("Configuring cloth" in r.getMessage() for r in caplog.records)
+
+
+def test_points_kilometres_apart_are_refused_with_bounds_and_node_count():
+    x = np.array([0.0, 3000.0, 1500.0])
+    nodes = cloth_nodes((0.0, 0.0, 3000.0, 3000.0), 0.5)
+    assert nodes == 6004 * 6004
+    bounds = r"x 0\.00\.\.3000\.00, y 0\.00\.\.3000\.00"
+    with pytest.raises(ParameterError, match=rf"{bounds}.*{nodes} nodes.*max_cloth_nodes"):
+        csf_ground(x, x, np.zeros(3))
+
+
+def test_scattered_points_are_refused_as_too_sparse():
+    # 300 m apart: a modest cloth of 364,816 nodes, but 182,408 per point.
+    x = np.array([0.0, 300.0])
+    with pytest.raises(ParameterError, match=r"2 point\(s\).*364816 nodes.*max_nodes_per_point"):
+        csf_ground(x, x, np.zeros(2))
+
+
+def test_zero_and_single_points():
+    assert csf_ground(np.zeros(0), np.zeros(0), np.zeros(0)).shape == (0,)
+    assert csf_ground(np.array([10.0]), np.array([20.0]), np.array([1.0])).tolist() == [True]
+
+
+def test_bad_points_are_refused():
+    with pytest.raises(ParameterError, match="equal length"):
+        csf_ground(np.zeros(3), np.zeros(3), np.zeros(2))
+    with pytest.raises(ParameterError, match="non-finite x"):
+        csf_ground(np.array([np.inf, 0.0]), np.zeros(2), np.zeros(2))
+
+
+@pytest.mark.parametrize("changes, word", [
+    ({"rigidness": 4}, "rigidness"), ({"rigidness": True}, "rigidness"),
+    ({"cloth_resolution": 0.0}, "cloth_resolution"), ({"iterations": 0}, "iterations"),
+    ({"slope_smooth": 1}, "slope_smooth"), ({"max_cloth_nodes": -1}, "max_cloth_nodes")])
+def test_params_are_validated(changes, word):
+    with pytest.raises(ParameterError, match=word):
+        CSFParams(**changes)
+
+
+def test_progress_and_cancel(box_scene):
+    x, y, z, _ = box_scene
+    seen = []
+    csf_ground(x, y, z, progress=Progress.of(lambda f, m: seen.append(f)))
+    assert seen == [0.0, 1.0]
+    with pytest.raises(CancelledError):
+        csf_ground(x, y, z, progress=Progress.of(cancelled=lambda: True))
