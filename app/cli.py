@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from core.config import METHODS
 from core.errors import SubsidenceError
 
 log = logging.getLogger("subsidence.cli")
@@ -77,8 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", required=True, type=Path, help="output folder")
     run.add_argument("--demo", action="store_true",
                      help="run on the built-in synthetic demo scene instead of files")
-    run.add_argument("--method", choices=("unet", "none"), default="unet",
-                     help="unet (the paper's algorithm) or none (no filtering); default unet")
+    run.add_argument("--method", choices=METHODS, default="unet",
+                     help="unet (the paper's algorithm), none (no filtering), or the ground "
+                          "filters smrf, csf, atin with their paper defaults; default unet")
     run.add_argument("--ulim", type=_number, default=0.20,
                      help="uncertainty limit in metres (default 0.20)")
     run.add_argument("--spacing", type=_number, default=10.0,

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field, fields
 from core.errors import ParameterError
 
 #: Methods that :func:`core.pipeline.run` knows.
-METHODS = ("unet", "none")
+METHODS = ("unet", "none", "smrf", "csf", "atin")
 #: Arithmetic choices of network inference.
 PRECISIONS = ("fp32", "bf16")
 
@@ -54,8 +54,9 @@ class PipelineConfig:
     node_origin : tuple of float
         A point of the node lattice; nodes sit at ``origin + k * spacing``.
     method : str
-        ``"unet"`` (the paper's algorithm) or ``"none"`` (its "w/o filtering"
-        baseline, 2.2).
+        ``"unet"`` (the paper's algorithm), ``"none"`` (its "w/o filtering"
+        baseline) or a ground filter it compares with: ``"smrf"``, ``"csf"``,
+        ``"atin"`` (2.2).
     batch_size : int
         Patches per network forward pass; bounds inference memory.
     chunk_points : int

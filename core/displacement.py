@@ -271,17 +271,20 @@ def grouped_median(group: np.ndarray, values: np.ndarray, n_groups: int
 def baseline_displacement(nodes: NodeGrid, cells1: np.ndarray, cells2: np.ndarray,
                           points1: tuple[np.ndarray, np.ndarray],
                           points2: tuple[np.ndarray, np.ndarray],
-                          config: PipelineConfig) -> Displacement:
-    """The paper's "w/o filtering" baseline: the median of all points in each square.
+                          config: PipelineConfig, method: str = "none") -> Displacement:
+    """Median of the points in each square: "w/o filtering", or of a filter's ground (2.2).
 
     Parameters
     ----------
     points1, points2 : (node index, z) arrays
-        Every point of each epoch that fell in a node square, with its node.
+        The points of each epoch that fell in a node square (all of them for
+        ``none``, the ground-classified ones for a filter), with their node.
+    method : str
+        The method the points come from, for the result.
     """
     n = len(nodes)
     z1, used1 = grouped_median(points1[0], points1[1], n)
     z2, used2 = grouped_median(points2[0], points2[1], n)
     nan = np.full(n, np.nan)
-    return _finish(nodes, "none", None, z1, z2, nan, nan, cells1, cells2, used1, used2, config)
+    return _finish(nodes, method, None, z1, z2, nan, nan, cells1, cells2, used1, used2, config)
 

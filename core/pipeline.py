@@ -88,7 +88,7 @@ def versions() -> dict[str, str]:
 
 
 def raster_grid(nodes: NodeGrid, data_extent, config: PipelineConfig,
-                crs: CRS | None) -> GridSpec:
+                crs: CRS | None, margin: float | None = None) -> GridSpec:
     """The ``uni`` grid: node squares plus the context margin, cut to the data.
 
     Cutting to the data (plus the margin) keeps empty ground beyond the cloud
@@ -96,23 +96,25 @@ def raster_grid(nodes: NodeGrid, data_extent, config: PipelineConfig,
     nodes out there lie outside the data anyway. Edges fall on whole sparse
     cells so the 1 m blocks of outlier removal line up.
     """
-    pad = config.square_size / 2 + config.margin
-    xmin = max(nodes.x.min() - pad, data_extent[0] - config.margin)
-    ymin = max(nodes.y.min() - pad, data_extent[1] - config.margin)
-    xmax = min(nodes.x.max() + pad, data_extent[2] + config.margin)
-    ymax = min(nodes.y.max() + pad, data_extent[3] + config.margin)
+    margin = config.margin if margin is None else margin
+    pad = config.square_size / 2 + margin
+    xmin = max(nodes.x.min() - pad, data_extent[0] - margin)
+    ymin = max(nodes.y.min() - pad, data_extent[1] - margin)
+    xmax = min(nodes.x.max() + pad, data_extent[2] + margin)
+    ymax = min(nodes.y.max() + pad, data_extent[3] + margin)
     if xmin >= xmax or ymin >= ymax:
         raise EmptyDataError(
-            f"no node of the region lies within {config.margin} m of the data "
-            f"({_box(data_extent)})")
+            f"no node of the region lies within {margin} m of the data ({_box(data_extent)})")
     return GridSpec.covering(xmin, ymin, xmax, ymax, config.cell_size, crs,
                              align=config.sparse_cell)
 
 
 #: Peak bytes held per ``uni`` cell, by method: the U-Net path keeps the raw and
 #: cleaned ``uni`` (float64), counts, the inpainting workspace, ``hgauss`` and the
-#: float32 ``hdgauss``; the baseline only ``uni``, counts and the square owners.
-_BYTES_PER_CELL = {"unet": 64, "none": 24}
+#: float32 ``hdgauss``; the baseline and the filters ``uni``, counts and the
+#: square owners (the filters' own grids are coarser and their points are
+#: accounted for by the filters themselves).
+_BYTES_PER_CELL = {"unet": 64, "none": 24, "smrf": 24, "csf": 24, "atin": 24}
 #: Share of the available memory a run may plan to use.
 _MEMORY_SHARE = 0.8
 
@@ -182,40 +184,201 @@ def _load_model(path: Path | None, config: PipelineConfig):
     return loaded, device
 
 
+#: Ground filters of the paper's comparison: module, parameter class, filter function.
+FILTERS = {"smrf": ("core.smrf", "SMRFParams", "smrf_ground"),
+           "csf": ("core.csf", "CSFParams", "csf_ground"),
+           "atin": ("core.atin", "ATINParams", "atin_ground")}
+
+
+def filter_parts(method: str, params=None):
+    """The parameters (defaults when ``params`` is None) and filter function of a method."""
+    import importlib
+
+    module_name, params_name, fn_name = FILTERS[method]
+    module = importlib.import_module(module_name)
+    cls = getattr(module, params_name)
+    if params is None:
+        params = cls()
+    elif not isinstance(params, cls):
+        raise ParameterError(
+            f"method {method!r} takes {params_name}, got {type(params).__name__}")
+    return params, getattr(module, fn_name)
+
+
+def _context(config: PipelineConfig, params) -> float:
+    """Margin a method needs around the node squares (SMRF's largest window, if larger)."""
+    return max(config.margin, float(getattr(params, "max_window", 0.0)))
+
+
 def _grid_epoch(info, epoch_crs, grid: GridSpec, config: PipelineConfig, progress: Progress,
-                owner: np.ndarray | None, label: str):
-    """Stream one epoch onto the grid; also collect square points for the baseline."""
+                owner: np.ndarray | None, keep_all: bool, label: str):
+    """Stream one epoch onto the grid.
+
+    Also collects, for the square medians, the ``(node, z)`` of the points in
+    node squares (``owner`` given) or every point ``(x, y, z)`` for a ground
+    filter (``keep_all``).
+    """
     acc = UniAccumulator(grid)
-    node_idx, node_z = [], []
+    kept = []
     for x, y, z in reading.read_points(info, bbox=grid.bounds, target_crs=epoch_crs,
                                        chunk_points=config.chunk_points,
                                        progress=progress):
         flat = acc.cell_index(x, y)
         acc.add(z, flat)
-        if owner is not None:
-            inside = flat >= 0
-            who = np.full(flat.shape, -1, dtype=np.int32)
-            who[inside] = owner.ravel()[flat[inside]]
+        if keep_all:
+            kept.append((x, y, z))
+        elif owner is not None:
+            who = _owners(owner, flat)
             keep = who >= 0
-            node_idx.append(who[keep])
-            node_z.append(z[keep])
+            kept.append((who[keep], z[keep]))
     uni = acc.result()
     if uni.points == 0:
         raise EmptyDataError(f"{label}: no point falls inside the region's raster {_box(grid.bounds)}")
     points = None
-    if owner is not None:
-        points = (np.concatenate(node_idx) if node_idx else np.zeros(0, np.int32),
-                  np.concatenate(node_z) if node_z else np.zeros(0))
+    if keep_all or owner is not None:
+        width = 3 if keep_all else 2
+        points = tuple(np.concatenate([k[i] for k in kept]) if kept else np.zeros(0)
+                       for i in range(width))
     return uni, points
+
+
+def _owners(owner: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Node owning each flat cell index (``-1`` for none or off the grid)."""
+    who = np.full(flat.shape, -1, dtype=np.int32)
+    inside = flat >= 0
+    who[inside] = owner.ravel()[flat[inside]]
+    return who
 
 
 def _square_counts(uni: Uni, squares: NodeSquares) -> np.ndarray:
     return (squares.take(uni.count, 0) > 0).sum(axis=1)
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """Both epochs read onto one grid: what every method starts from.
+
+    Attributes
+    ----------
+    infos : (CloudInfo, CloudInfo)
+    epochs : reading.EpochCRS
+    region : Region
+    nodes : NodeGrid
+    grid : GridSpec
+    squares : NodeSquares
+    unis : (Uni, Uni)
+    cells : (ndarray, ndarray)
+        Non-empty ``uni`` cells of each node square, per epoch.
+    points : tuple or None
+        Per epoch, ``(node, z)`` of the square points (method ``none``) or all
+        points ``(x, y, z)`` (ground filters); ``None`` for the U-Net.
+    """
+
+    infos: tuple
+    epochs: object
+    region: Region
+    nodes: NodeGrid
+    grid: GridSpec
+    squares: NodeSquares
+    unis: tuple
+    cells: tuple
+    points: tuple | None
+
+
+def check_inputs(epoch1, epoch2, region, config: PipelineConfig, *, crs=None, region_crs=None,
+                 margin: float | None = None):
+    """The cheap checks: headers, CRSs, region, overlap, nodes, raster and memory.
+
+    Returns ``(infos, epochs, region, nodes, grid)`` without reading any point.
+    """
+    info1 = reading.inspect_cloud(epoch1, crs_override=crs)
+    info2 = reading.inspect_cloud(epoch2, crs_override=crs)
+    for i, info in ((1, info1), (2, info2)):
+        if info.point_count == 0:
+            raise EmptyDataError(f"epoch {i} ({info.path}) holds no points")
+    epochs = reading.reconcile_crs(info1, info2)
+    reg = read_region(region, epochs.crs, region_crs)
+    common = _check_coverage(reading.extent_in(info1, epochs.crs),
+                             reading.extent_in(info2, epochs.crs), reg)
+    nodes = make_nodes(reg, config)
+    grid = raster_grid(nodes, common, config, epochs.crs, margin)
+    _check_memory(grid, config)
+    return (info1, info2), epochs, reg, nodes, grid
+
+
+def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: Progress,
+            timer: _Timer) -> Prepared:
+    """Read both epochs onto the grid of :func:`check_inputs`.
+
+    ``collect`` is ``"squares"`` (points in node squares), ``"all"`` or ``None``.
+    """
+    infos, epochs, reg, nodes, grid = checked
+    log.info("%d nodes in a %d x %d cell raster (%s)", len(nodes), grid.nrows, grid.ncols,
+             epochs.crs.name if epochs.crs else "no CRS")
+    squares = NodeSquares.of(nodes, grid, config)
+    owner = squares.owner() if collect == "squares" else None
+    unis, points = [], []
+    for i, info in enumerate(infos, start=1):
+        with timer(f"grid_epoch{i}"):
+            uni, pts = _grid_epoch(info, epochs.crs, grid, config,
+                                   progress.sub((i - 1) / 2, i / 2), owner, collect == "all",
+                                   f"epoch {i} ({info.path})")
+        unis.append(uni)
+        points.append(pts)
+    cells = tuple(_square_counts(u, squares) for u in unis)
+    return Prepared(infos, epochs, reg, nodes, grid, squares, tuple(unis), cells,
+                    tuple(points) if collect else None)
+
+
+def unet_step(prep: Prepared, config: PipelineConfig, loaded, device, progress: Progress,
+              timer: _Timer) -> Displacement:
+    """Outliers, smoothing and inference of both epochs, then node medians (2.1)."""
+    from core.inference import predict_squares
+    from core.outliers import remove_outliers
+    from core.smoothing import hdgauss
+
+    cells1, cells2 = prep.cells
+    limit = config.max_empty_fraction * config.output_cells ** 2
+    which = prep.squares.fits & ((config.output_cells ** 2 - cells1) < limit) & \
+        ((config.output_cells ** 2 - cells2) < limit)
+    cells = []
+    for i, uni in enumerate(prep.unis, start=1):
+        base = (i - 1) / 2
+        with timer(f"outliers_epoch{i}"):
+            clean = remove_outliers(uni.z, config, progress.sub(base, base + 0.15))
+        with timer(f"smoothing_epoch{i}"):
+            progress.sub(base + 0.15, base + 0.2).step(0.0, f"Gaussian smoothing, epoch {i}")
+            net_input = hdgauss(clean.uni.values, config)
+        with timer(f"inference_epoch{i}"):
+            corr, logvar = predict_squares(net_input, prep.squares, which, loaded.model, config,
+                                           device, progress.sub(base + 0.2, base + 0.5))
+        cells.append(EpochCells.build(prep.squares.take(clean.uni.values, np.nan), corr, logvar,
+                                      config.max_correction))
+        del net_input, clean
+    with timer("displacement"):
+        return unet_displacement(prep.nodes, cells1, cells2, tuple(cells), config)
+
+
+def filter_step(prep: Prepared, config: PipelineConfig, method: str, params,
+                progress: Progress, timer: _Timer) -> Displacement:
+    """Median of the ground points of a filter in each node square (2.2)."""
+    params, ground_fn = filter_parts(method, params)
+    owner = prep.squares.owner()
+    acc = UniAccumulator(prep.grid)
+    square_points = []
+    for i, (x, y, z) in enumerate(prep.points, start=1):
+        with timer(f"{method}_epoch{i}"):
+            ground = ground_fn(x, y, z, params, progress.sub((i - 1) / 2, i / 2))
+        who = _owners(owner, acc.cell_index(x[ground], y[ground]))
+        keep = who >= 0
+        square_points.append((who[keep], z[ground][keep]))
+    with timer("displacement"):
+        return baseline_displacement(prep.nodes, *prep.cells, *square_points, config, method)
+
+
 def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
         config: PipelineConfig | None = None, *, model: str | Path | None = None,
-        crs: str | None = None, region_crs: str | None = None,
+        ground_filter=None, crs: str | None = None, region_crs: str | None = None,
         progress: ProgressCallback | None = None, cancelled: CancelCheck | None = None
         ) -> RunResult:
     """Compute node displacements between two epochs.
@@ -227,9 +390,13 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
     region : path or str
         Region polygon (see :func:`core.nodes.read_region`).
     config : PipelineConfig, optional
-        Parameters; the paper's defaults when omitted.
+        Parameters; the paper's defaults when omitted. ``config.method`` picks
+        the method.
     model : path, optional
         U-Net checkpoint; the shipped default when omitted (method ``unet`` only).
+    ground_filter : SMRFParams, CSFParams or ATINParams, optional
+        Settings of the ground filter of methods ``smrf``, ``csf``, ``atin``
+        (their defaults when omitted).
     crs : str, optional
         CRS to assume for epochs whose files carry none (or override theirs).
     region_crs : str, optional
@@ -247,93 +414,66 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
     prog = Progress.of(progress, cancelled)
     timer = _Timer()
     t_start = time.perf_counter()
+    method = config.method
+    params = filter_parts(method, ground_filter)[0] if method in FILTERS else None
 
     with timer("inspect"):
         prog.step(0.0, "Reading headers")
-        info1 = reading.inspect_cloud(epoch1, crs_override=crs)
-        info2 = reading.inspect_cloud(epoch2, crs_override=crs)
-        for i, info in ((1, info1), (2, info2)):
-            if info.point_count == 0:
-                raise EmptyDataError(f"epoch {i} ({info.path}) holds no points")
-        epochs = reading.reconcile_crs(info1, info2)
-        work_crs = epochs.crs
-        reg = read_region(region, work_crs, region_crs)
-        common = _check_coverage(reading.extent_in(info1, work_crs),
-                                 reading.extent_in(info2, work_crs), reg)
-        nodes = make_nodes(reg, config)
-        grid = raster_grid(nodes, common, config, work_crs)
-        _check_memory(grid, config)
+        checked = check_inputs(epoch1, epoch2, region, config, crs=crs, region_crs=region_crs,
+                               margin=_context(config, params) if params else None)
         loaded = device = None
-        if config.method == "unet":
+        if method == "unet":
             loaded, device = _load_model(model, config)
-    log.info("%d nodes in a %d x %d cell raster (%s)", len(nodes), grid.nrows, grid.ncols,
-             work_crs.name if work_crs else "no CRS")
 
-    squares = NodeSquares.of(nodes, grid, config)
-    owner = squares.owner() if config.method == "none" else None
-    unet = config.method == "unet"
-    spans = ((0.02, 0.30), (0.30, 0.58)) if unet else ((0.02, 0.50), (0.50, 0.98))
-    unis, points = [], []
-    for i, (info, span) in enumerate(zip((info1, info2), spans), start=1):
-        with timer(f"grid_epoch{i}"):
-            uni, pts = _grid_epoch(info, work_crs, grid, config, prog.sub(*span), owner,
-                                   f"epoch {i} ({info.path})")
-        unis.append(uni)
-        points.append(pts)
-    cells1, cells2 = (_square_counts(u, squares) for u in unis)
-
+    collect = {"unet": None, "none": "squares"}.get(method, "all")
+    read_share = 0.5 if method == "unet" else 0.8
+    prep = prepare(checked, config, collect=collect, progress=prog.sub(0.02, read_share),
+                   timer=timer)
+    rest = prog.sub(read_share, 0.99)
     model_record = None
-    if unet:
-        from core.inference import predict_squares
-        from core.outliers import remove_outliers
-        from core.smoothing import hdgauss
-
-        limit = config.max_empty_fraction * config.output_cells ** 2
-        which = squares.fits & ((config.output_cells ** 2 - cells1) < limit) & \
-            ((config.output_cells ** 2 - cells2) < limit)
-        cells = []
-        for i, uni in enumerate(unis, start=1):
-            base = 0.58 + (i - 1) * 0.20
-            with timer(f"outliers_epoch{i}"):
-                clean = remove_outliers(uni.z, config, prog.sub(base, base + 0.04))
-            with timer(f"smoothing_epoch{i}"):
-                prog.sub(base + 0.04, base + 0.05).step(0.0, f"Gaussian smoothing, epoch {i}")
-                net_input = hdgauss(clean.uni.values, config)
-            with timer(f"inference_epoch{i}"):
-                corr, logvar = predict_squares(net_input, squares, which, loaded.model, config,
-                                               device, prog.sub(base + 0.05, base + 0.20))
-            cells.append(EpochCells.build(squares.take(clean.uni.values, np.nan), corr, logvar,
-                                          config.max_correction))
-            del net_input, clean
-        with timer("displacement"):
-            result = unet_displacement(nodes, cells1, cells2, tuple(cells), config)
+    if method == "unet":
+        result = unet_step(prep, config, loaded, device, rest, timer)
         model_record = {"path": str(model or DEFAULT_MODEL), **loaded.identity,
                         "architecture": loaded.architecture,
                         "input_convention": loaded.input_convention,
-                        "training": loaded.training, "device": str(device)}
-    else:
+                        "training": loaded.training, "device": str(device),
+                        "precision": config.precision}
+    elif method == "none":
         with timer("displacement"):
-            result = baseline_displacement(nodes, cells1, cells2, points[0], points[1], config)
+            result = baseline_displacement(prep.nodes, *prep.cells, *prep.points, config)
+    else:
+        result = filter_step(prep, config, method, params, rest, timer)
     prog.step(1.0, "Done")
+    return RunResult(result, prep.epochs.crs, prep.region,
+                     _record(prep, config, params, model_record, timer, t_start, result))
 
-    record = {
+
+def _record(prep: Prepared, config: PipelineConfig, params, model_record, timer: _Timer,
+            t_start: float, result: Displacement) -> dict:
+    """The run record: inputs, CRS decisions, parameters, versions, model, timings."""
+    from dataclasses import asdict
+
+    work_crs = prep.epochs.crs
+    return {
         "engine": "subsidence",
         "inputs": {
             f"epoch{i}": {**info.to_record(), "points_on_grid": u.points,
                           "empty_cells_fraction": float(u.empty.mean())}
-            for i, (info, u) in enumerate(zip((info1, info2), unis), start=1)},
+            for i, (info, u) in enumerate(zip(prep.infos, prep.unis), start=1)},
         "crs": {"working": work_crs.to_wkt() if work_crs else None,
                 "name": work_crs.name if work_crs else None,
                 "epsg": work_crs.to_epsg() if work_crs else None,
-                "epoch2_reprojected": epochs.transform_epoch2,
-                "warnings": list(epochs.warnings)},
-        "region": {"source": reg.source, "area_m2": reg.area, "warnings": list(reg.warnings),
-                   "wkt": reg.geometry.wkt},
-        "grid": {"res": grid.res, "bounds": list(grid.bounds), "shape": list(grid.shape)},
-        "parameters": config.to_dict(),
+                "epoch2_reprojected": prep.epochs.transform_epoch2,
+                "warnings": list(prep.epochs.warnings)},
+        "region": {"source": prep.region.source, "area_m2": prep.region.area,
+                   "warnings": list(prep.region.warnings), "wkt": prep.region.geometry.wkt},
+        "grid": {"res": prep.grid.res, "bounds": list(prep.grid.bounds),
+                 "shape": list(prep.grid.shape)},
+        "parameters": {**config.to_dict(),
+                       **({"ground_filter": {"name": config.method, **asdict(params)}}
+                          if params is not None else {})},
         "model": model_record,
         "versions": versions(),
         "timings_s": {**timer.seconds, "total": time.perf_counter() - t_start},
         "summary": result.summary(),
     }
-    return RunResult(result, work_crs, reg, record)

@@ -109,3 +109,13 @@ def test_bf16_inference_matches_fp32_on_a_constant_model(bare_pair, zero_model):
             for p in ("fp32", "bf16")]
     np.testing.assert_allclose(runs[1].dz, runs[0].dz, atol=1e-6)
     np.testing.assert_allclose(runs[1].u1, runs[0].u1, rtol=0.01)
+
+
+@pytest.mark.parametrize("method", ["smrf", "csf"])
+def test_ground_filters_recover_a_known_lowering(bare_pair, method):
+    res = run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"],
+              PipelineConfig(method=method))
+    d = res.displacement
+    assert d.method == method and d.determined.all()
+    np.testing.assert_allclose(d.dz, -0.30, atol=0.005)
+    assert res.record["parameters"]["ground_filter"]["name"] == method
