@@ -57,7 +57,7 @@ class RunResult:
     record: dict = field(repr=False)
 
 
-class _Timer:
+class Timer:
     """Accumulates wall-clock seconds per named stage."""
 
     def __init__(self) -> None:
@@ -167,7 +167,8 @@ def _box(b) -> str:
     return f"x {b[0]:.2f}..{b[2]:.2f}, y {b[1]:.2f}..{b[3]:.2f}"
 
 
-def _load_model(path: Path | None, config: PipelineConfig):
+def load_model(path: Path | None, config: PipelineConfig):
+    """Load a U-Net checkpoint (the shipped default when ``path`` is None) for ``config``."""
     from core import network
 
     path = DEFAULT_MODEL if path is None else Path(path)
@@ -205,8 +206,8 @@ def filter_parts(method: str, params=None):
     return params, getattr(module, fn_name)
 
 
-def _context(config: PipelineConfig, params) -> float:
-    """Margin a method needs around the node squares (SMRF's largest window, if larger)."""
+def filter_margin(config: PipelineConfig, params) -> float:
+    """Margin a filter needs around the node squares (SMRF's largest window, if larger)."""
     return max(config.margin, float(getattr(params, "max_window", 0.0)))
 
 
@@ -228,7 +229,7 @@ def _grid_epoch(info, epoch_crs, grid: GridSpec, config: PipelineConfig, progres
         if keep_all:
             kept.append((x, y, z))
         elif owner is not None:
-            who = _owners(owner, flat)
+            who = owners_of(owner, flat)
             keep = who >= 0
             kept.append((who[keep], z[keep]))
     uni = acc.result()
@@ -242,7 +243,7 @@ def _grid_epoch(info, epoch_crs, grid: GridSpec, config: PipelineConfig, progres
     return uni, points
 
 
-def _owners(owner: np.ndarray, flat: np.ndarray) -> np.ndarray:
+def owners_of(owner: np.ndarray, flat: np.ndarray) -> np.ndarray:
     """Node owning each flat cell index (``-1`` for none or off the grid)."""
     who = np.full(flat.shape, -1, dtype=np.int32)
     inside = flat >= 0
@@ -307,7 +308,7 @@ def check_inputs(epoch1, epoch2, region, config: PipelineConfig, *, crs=None, re
 
 
 def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: Progress,
-            timer: _Timer) -> Prepared:
+            timer: Timer) -> Prepared:
     """Read both epochs onto the grid of :func:`check_inputs`.
 
     ``collect`` is ``"squares"`` (points in node squares), ``"all"`` or ``None``.
@@ -331,7 +332,7 @@ def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: P
 
 
 def unet_step(prep: Prepared, config: PipelineConfig, loaded, device, progress: Progress,
-              timer: _Timer) -> Displacement:
+              timer: Timer) -> Displacement:
     """Outliers, smoothing and inference of both epochs, then node medians (2.1)."""
     from core.inference import predict_squares
     from core.outliers import remove_outliers
@@ -360,7 +361,7 @@ def unet_step(prep: Prepared, config: PipelineConfig, loaded, device, progress: 
 
 
 def filter_step(prep: Prepared, config: PipelineConfig, method: str, params,
-                progress: Progress, timer: _Timer) -> Displacement:
+                progress: Progress, timer: Timer) -> Displacement:
     """Median of the ground points of a filter in each node square (2.2)."""
     params, ground_fn = filter_parts(method, params)
     owner = prep.squares.owner()
@@ -369,7 +370,7 @@ def filter_step(prep: Prepared, config: PipelineConfig, method: str, params,
     for i, (x, y, z) in enumerate(prep.points, start=1):
         with timer(f"{method}_epoch{i}"):
             ground = ground_fn(x, y, z, params, progress.sub((i - 1) / 2, i / 2))
-        who = _owners(owner, acc.cell_index(x[ground], y[ground]))
+        who = owners_of(owner, acc.cell_index(x[ground], y[ground]))
         keep = who >= 0
         square_points.append((who[keep], z[ground][keep]))
     with timer("displacement"):
@@ -412,7 +413,7 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
     """
     config = config or PipelineConfig()
     prog = Progress.of(progress, cancelled)
-    timer = _Timer()
+    timer = Timer()
     t_start = time.perf_counter()
     method = config.method
     params = filter_parts(method, ground_filter)[0] if method in FILTERS else None
@@ -420,10 +421,10 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
     with timer("inspect"):
         prog.step(0.0, "Reading headers")
         checked = check_inputs(epoch1, epoch2, region, config, crs=crs, region_crs=region_crs,
-                               margin=_context(config, params) if params else None)
+                               margin=filter_margin(config, params) if params else None)
         loaded = device = None
         if method == "unet":
-            loaded, device = _load_model(model, config)
+            loaded, device = load_model(model, config)
 
     collect = {"unet": None, "none": "squares"}.get(method, "all")
     read_share = 0.5 if method == "unet" else 0.8
@@ -448,7 +449,7 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
                      _record(prep, config, params, model_record, timer, t_start, result))
 
 
-def _record(prep: Prepared, config: PipelineConfig, params, model_record, timer: _Timer,
+def _record(prep: Prepared, config: PipelineConfig, params, model_record, timer: Timer,
             t_start: float, result: Displacement) -> dict:
     """The run record: inputs, CRS decisions, parameters, versions, model, timings."""
     from dataclasses import asdict

@@ -1,0 +1,69 @@
+"""``subsidence compare``: the paper's comparison of methods on one epoch pair.
+
+Runs "w/o filtering", the U-Net at 15, 20 and 25 cm and the SMRF, CSF and
+ATIN sweeps of section 2.2 (or the methods given), evaluates every variant
+against the reference and ranks them by TOPSIS; writes the best variant of
+each method as the paper's tables (Markdown, CSV), every variant's metrics,
+class maps and an HTML page with the maps side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``compare`` on the CLI's subparsers."""
+    from core.comparison import METHOD_NAMES
+
+    p = subparsers.add_parser("compare", help="rank methods and parameter sweeps by TOPSIS",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("epoch1", help="LAS/LAZ file of epoch 1")
+    p.add_argument("epoch2", help="LAS/LAZ file of epoch 2")
+    p.add_argument("--region", required=True, help="region polygon (GeoJSON, WKT, shapefile)")
+    p.add_argument("--reference", required=True, metavar="zero|CSV|RASTER",
+                   help="'zero' for a stable area, a CSV of node dz_m, or a raster")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--methods", default=",".join(METHOD_NAMES),
+                   help=f"comma-separated subset of {','.join(METHOD_NAMES)} (default: all)")
+    p.add_argument("--postfilter", choices=("iqr",),
+                   help="also rank every variant with the moving-window IQR post-filter")
+    p.add_argument("--model", type=Path, help="U-Net checkpoint (default: the shipped model)")
+    p.add_argument("--spacing", type=float, default=10.0, help="node spacing (m)")
+    p.add_argument("--workers", type=int, default=1, help="processes for the ground filters")
+    p.add_argument("--crs", help="CRS of epochs whose files carry none")
+    p.add_argument("--region-crs", help="CRS of the region polygon if its file has none")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    p.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``subsidence compare``."""
+    from app.cli import _ConsoleProgress
+    from core import comparison, evaluation
+    from core.config import PipelineConfig
+    from core.export import check_outputs
+
+    check_outputs(args.out, args.overwrite, ("table.md", "table.csv", "variants.csv",
+                                             "comparison.json", "comparison.html"))
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    variants = comparison.default_variants(methods, postfilter=args.postfilter == "iqr")
+    config = PipelineConfig(node_spacing=args.spacing, device=args.device)
+    comp = comparison.compare(args.epoch1, args.epoch2, args.region, args.reference, variants,
+                              config, model=args.model, crs=args.crs,
+                              region_crs=args.region_crs, workers=args.workers,
+                              progress=_ConsoleProgress(enabled=not args.quiet))
+    comparison.write_comparison(args.out, comp, overwrite=args.overwrite)
+    print("| " + " | ".join(evaluation.TABLE_HEADER) + " |")
+    print("|---|---|---|---|---|")
+    for row in evaluation.table_rows(comp.best):
+        print("| " + " | ".join(row) + " |")
+    if not args.quiet:
+        print(f"outputs in {args.out}", file=sys.stderr)
+    return 0
