@@ -239,6 +239,9 @@ class RunPanel(QWidget):
         self.method = _compact(QComboBox())
         self.method.addItem("U-Net (the paper's method)", "unet")
         self.method.addItem("None (median of all points, w/o filtering)", "none")
+        self.method.addItem("SMRF ground filter (paper defaults)", "smrf")
+        self.method.addItem("CSF ground filter (paper defaults)", "csf")
+        self.method.addItem("ATIN ground filter (paper defaults)", "atin")
         self.method.setToolTip("U-Net corrects vegetation with a trained network; 'none' is the "
                                "unfiltered baseline")
         self.model = QLineEdit(readOnly=True, placeholderText="default model (not installed)")

@@ -519,7 +519,7 @@ class ViewModel(QObject):
     # ------------------------------------------------------------------ method, model
 
     def set_method(self, method: str) -> None:
-        """``"unet"`` or ``"none"``."""
+        """One of :data:`core.config.METHODS`."""
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if method != self.method:
