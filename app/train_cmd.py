@@ -28,7 +28,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("train", help="train the U-Net on synthetic scenes",
                               description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, type=Path,
-                   help="folder for best.pt, last.pt and log.csv")
+                   help="folder for best.pt, last.pt, log.csv and curves.png")
     p.add_argument("--synthetic", type=int, default=100,
                    help="synthetic training scenes (two images each; default 100)")
     p.add_argument("--validation-synthetic", type=int, default=20,
@@ -102,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
                                                   seeds["validation"][-1]],
                              "command": sys.argv},
                    progress=progress)
+    from core.figures import training_curves
+
+    training_curves(args.out / "curves.png", result.log_csv)
     if not args.quiet:
         print(f"stopped ({result.stopped}) after {result.epochs} epochs, {result.iterations} "
               f"iterations; best validation loss {result.best_validation_loss:.4f} in "

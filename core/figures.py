@@ -115,3 +115,21 @@ def density_plot(path: Path, errors: Sequence[np.ndarray], labels: Sequence[str]
     ax.set_ylabel("probability density [1/cm]")
     ax.legend(fontsize="small", frameon=False)
     fig.savefig(path, format="png")
+
+
+def training_curves(path: Path, log_csv: Path) -> None:
+    """Write the training and validation loss (Eq. 7) of a training log as PNG."""
+    import csv
+
+    with open(log_csv, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    it = np.array([float(r["iteration"]) for r in rows])
+    fig = _figure((6.4, 4.0))
+    ax = fig.add_subplot()
+    ax.plot(it, [float(r["train_loss"]) for r in rows], label="training (mean since last check)")
+    ax.plot(it, [float(r["validation_loss"]) for r in rows], label="validation")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss, Equation 7")
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False)
+    fig.savefig(path, format="png")
