@@ -111,7 +111,7 @@ def test_bf16_inference_matches_fp32_on_a_constant_model(bare_pair, zero_model):
     np.testing.assert_allclose(runs[1].u1, runs[0].u1, rtol=0.01)
 
 
-@pytest.mark.parametrize("method", ["smrf", "csf"])
+@pytest.mark.parametrize("method", ["smrf", "csf", "atin"])
 def test_ground_filters_recover_a_known_lowering(bare_pair, method):
     res = run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"],
               PipelineConfig(method=method))
