@@ -213,7 +213,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"subsidence: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
-        print("subsidence: interrupted; no output was written", file=sys.stderr)
+        print("subsidence: interrupted (runs leave no partial output; training keeps last.pt "
+              "for --resume)", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # the last line of defence: one line, never a traceback
         if args.debug:
