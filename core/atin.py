@@ -98,6 +98,7 @@ import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
 from core.errors import EmptyDataError, ParameterError
+from core.points import checked_points
 from core.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -198,7 +199,7 @@ def atin_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: ATINParams 
     """
     params = params or ATINParams()
     progress = progress or Progress()
-    points = _points(x, y, z)
+    points = checked_points(x, y, z)
     n = points.shape[0]
     if n < 3:
         raise EmptyDataError(f"ATIN needs at least 3 points to build a TIN, got {n}")
@@ -207,21 +208,6 @@ def atin_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: ATINParams 
     points -= (points.min(axis=0) + points.max(axis=0)) / 2
     seeds, own = _seeds(points, params.cell)
     return _densify(points, seeds, own, params, progress)
-
-
-def _points(x, y, z) -> np.ndarray:
-    """``(n, 3)`` float64 copy of the coordinates, checked."""
-    arrays = [np.asarray(v, dtype=np.float64) for v in (x, y, z)]
-    if len({a.shape for a in arrays}) != 1 or arrays[0].ndim != 1:
-        raise ParameterError(
-            f"x, y and z must be 1-D arrays of equal length, got shapes "
-            f"{', '.join(str(a.shape) for a in arrays)}")
-    for name, a in zip("xyz", arrays):
-        bad = int(np.count_nonzero(~np.isfinite(a)))
-        if bad:
-            raise ParameterError(
-                f"{bad} point(s) have a non-finite {name}; coordinates must be finite")
-    return np.column_stack(arrays)
 
 
 def _lowest_per_key(key: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

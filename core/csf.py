@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.errors import ParameterError
+from core.points import checked_points
 from core.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -161,7 +162,7 @@ def csf_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: CSFParams | 
     """
     params = params or CSFParams()
     progress = progress or Progress()
-    points = _points(x, y, z)
+    points = checked_points(x, y, z)
     n = points.shape[0]
     if n == 0:
         return np.zeros(0, dtype=bool)
@@ -191,21 +192,6 @@ def _describe(bounds: tuple[float, float, float, float]) -> str:
     """``x xmin..xmax, y ymin..ymax`` for error messages."""
     xmin, ymin, xmax, ymax = bounds
     return f"x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f}"
-
-
-def _points(x, y, z) -> np.ndarray:
-    """``(n, 3)`` C-contiguous float64 copy of the coordinates, checked."""
-    arrays = [np.asarray(v, dtype=np.float64) for v in (x, y, z)]
-    if len({a.shape for a in arrays}) != 1 or arrays[0].ndim != 1:
-        raise ParameterError(
-            f"x, y and z must be 1-D arrays of equal length, got shapes "
-            f"{', '.join(str(a.shape) for a in arrays)}")
-    for name, a in zip("xyz", arrays):
-        bad = int(np.count_nonzero(~np.isfinite(a)))
-        if bad:
-            raise ParameterError(
-                f"{bad} point(s) have a non-finite {name}; coordinates must be finite")
-    return np.column_stack(arrays)
 
 
 def _run(points: np.ndarray, params: CSFParams) -> np.ndarray:

@@ -58,6 +58,7 @@ from core.grid import GridSpec
 from core.gridding import grid_lowest
 from core.inpainting import inpaint
 from core.outliers import disk
+from core.points import checked_points
 from core.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -192,7 +193,7 @@ def smrf_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: SMRFParams 
     """
     params = params or SMRFParams()
     progress = progress or Progress()
-    x, y, z = _check_points(x, y, z)
+    x, y, z = checked_points(x, y, z).T
     if x.size == 0:
         return np.zeros(0, dtype=bool)
     grid = _grid(x, y, params)
@@ -228,22 +229,6 @@ def smrf_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: SMRFParams 
     ground = _classify(x, y, z, dem, grid, params)
     progress.step(1.0, "SMRF: points classified")
     return ground
-
-
-def _check_points(x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Coordinates as float64 1-D arrays of equal length, all finite."""
-    arrays = [np.asarray(v, dtype=np.float64) for v in (x, y, z)]
-    shapes = {a.shape for a in arrays}
-    if len(shapes) != 1 or arrays[0].ndim != 1:
-        raise ParameterError(
-            f"x, y and z must be 1-D arrays of equal length, got shapes "
-            f"{', '.join(str(a.shape) for a in arrays)}")
-    for name, a in zip("xyz", arrays):
-        bad = int(np.count_nonzero(~np.isfinite(a)))
-        if bad:
-            raise ParameterError(
-                f"{bad} point(s) have a non-finite {name}; coordinates must be finite")
-    return arrays[0], arrays[1], arrays[2]
 
 
 def _grid(x: np.ndarray, y: np.ndarray, params: SMRFParams) -> GridSpec:
