@@ -65,7 +65,12 @@ def test_epochs_that_do_not_overlap_are_reported_before_any_run(window, dialogs,
     assert window.vm.check_ready() is not None
 
 
-def test_unet_without_a_model_explains_what_to_do(window, dialogs, bare_pair):
+def test_unet_without_a_model_explains_what_to_do(window, dialogs, bare_pair, monkeypatch,
+                                                  tmp_path):
+    """An installation whose default model is missing (the user chose none either)."""
+    import core.pipeline
+
+    monkeypatch.setattr(core.pipeline, "DEFAULT_MODEL", tmp_path / "missing.pt")
     vm = window.vm
     window.open_epoch(1, bare_pair["epoch1"])
     window.open_epoch(2, bare_pair["epoch2"])
