@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="network arithmetic; bf16 is faster on AMX CPUs and recent GPUs")
     run.add_argument("--crs", help="CRS of epochs whose files carry none, e.g. EPSG:2180")
     run.add_argument("--region-crs", help="CRS of the region polygon if its file has none")
+    run.add_argument("--postfilter", choices=("iqr",),
+                     help="drop salt-and-pepper outliers with the moving-window IQR filter "
+                          "(150 m windows, 10 m step; paper, Discussion)")
     run.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     run.add_argument("-q", "--quiet", action="store_true", help="print only errors")
     run.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
@@ -142,11 +145,21 @@ def cmd_run(args: argparse.Namespace) -> int:
             epoch1, epoch2, region = args.epoch1, args.epoch2, args.region
         result = pipeline.run(epoch1, epoch2, region, config, model=args.model, crs=args.crs,
                               region_crs=args.region_crs, progress=progress)
+        displacement = result.displacement
         record = {**result.record, "command": sys.argv, "demo": bool(args.demo)}
-        written = write_outputs(args.out, result.displacement, result.crs, record,
+        if args.postfilter == "iqr":
+            from dataclasses import asdict
+
+            from core.postfilter import IQRParams, postfilter_displacement
+
+            params = IQRParams()
+            displacement = postfilter_displacement(displacement, params)
+            record["postfilter"] = {"name": "iqr", **asdict(params)}
+            record["summary"] = displacement.summary()
+        written = write_outputs(args.out, displacement, result.crs, record,
                                 overwrite=args.overwrite)
     if not args.quiet:
-        summary = result.record["summary"]
+        summary = record["summary"]
         parts = ", ".join(f"{k} {v}" for k, v in summary.items() if k != "nodes")
         print(f"{summary['nodes']} nodes ({parts}); wrote {', '.join(str(p) for p in written)}",
               file=sys.stderr)

@@ -124,3 +124,15 @@ def test_demo_command_ranks_the_variants(tmp_path, capsys, zero_model):
     for name in ("none", "unet_15", "unet_20", "unet_25"):
         assert (tmp_path / "d" / name / "displacement.csv").exists()
     assert (tmp_path / "d" / "evaluation" / "table.md").exists()
+
+
+def test_run_with_the_iqr_postfilter_records_it(tmp_path, capsys, bare_pair):
+    out = tmp_path / "pf"
+    rc, err = _run(capsys, bare_pair["epoch1"], bare_pair["epoch2"], "--region",
+                   bare_pair["region"], "--out", out, "--method", "none", "--postfilter", "iqr",
+                   "-q")
+    assert rc == 0, err
+    record = json.loads((out / "run.json").read_text())
+    assert record["postfilter"]["name"] == "iqr" and record["postfilter"]["window"] == 150
+    # 9 nodes are fewer than a window needs to vote, so nothing is dropped
+    assert record["summary"]["ok"] == 9
