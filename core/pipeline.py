@@ -146,21 +146,27 @@ def _overlap(a, b) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
+def check_epoch_overlap(extent1, extent2) -> tuple[float, float, float, float]:
+    """Refuse epochs whose extents do not overlap; return the extent both cover."""
+    if not _overlap(extent1, extent2):
+        raise EmptyDataError(
+            f"the epochs do not overlap: epoch 1 covers {_box(extent1)}, epoch 2 {_box(extent2)}")
+    return (max(extent1[0], extent2[0]), max(extent1[1], extent2[1]),
+            min(extent1[2], extent2[2]), min(extent1[3], extent2[3]))
+
+
 def _check_coverage(extent1, extent2, region: Region) -> tuple[float, float, float, float]:
     """Refuse epochs that do not overlap, or a region outside the data, before reading.
 
     Returns the extent both epochs cover.
     """
-    if not _overlap(extent1, extent2):
-        raise EmptyDataError(
-            f"the epochs do not overlap: epoch 1 covers {_box(extent1)}, epoch 2 {_box(extent2)}")
+    common = check_epoch_overlap(extent1, extent2)
     for i, ext in ((1, extent1), (2, extent2)):
         if not _overlap(ext, region.geometry.bounds):
             raise EmptyDataError(
                 f"the region {_box(region.geometry.bounds)} lies outside the data of epoch {i} "
                 f"({_box(ext)})")
-    return (max(extent1[0], extent2[0]), max(extent1[1], extent2[1]),
-            min(extent1[2], extent2[2]), min(extent1[3], extent2[3]))
+    return common
 
 
 def _box(b) -> str:

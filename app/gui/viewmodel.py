@@ -40,6 +40,7 @@ from core.errors import CRSError, EmptyDataError, OutputError, SubsidenceError
 from core.evaluation import (Evaluation, Reference, Variant, default_label, evaluate,
                              load_reference, rank_variants)
 from core.nodes import NodeGrid, Region, make_nodes, read_region
+from core.pipeline import check_epoch_overlap
 from core.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -102,14 +103,6 @@ def _file_identity(path: str | Path | None) -> list | None:
     except OSError:
         return [str(p.resolve()), None, None]
     return [str(p.resolve()), st.st_size, st.st_mtime_ns]
-
-
-def _overlaps(a, b) -> bool:
-    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
-
-
-def _box(b) -> str:
-    return f"x {b[0]:.2f} … {b[2]:.2f}, y {b[1]:.2f} … {b[3]:.2f}"
 
 
 class ViewModel(QObject):
@@ -326,12 +319,8 @@ class ViewModel(QObject):
             try:
                 epochs = reading.reconcile_crs(e1.info, e2.info)
                 self.working_crs, self.crs_warnings = epochs.crs, epochs.warnings
-                ext1 = reading.extent_in(e1.info, epochs.crs)
-                ext2 = reading.extent_in(e2.info, epochs.crs)
-                if not _overlaps(ext1, ext2):
-                    raise EmptyDataError(
-                        f"the epochs do not overlap: epoch 1 covers {_box(ext1)}, epoch 2 "
-                        f"{_box(ext2)}")
+                check_epoch_overlap(reading.extent_in(e1.info, epochs.crs),
+                                    reading.extent_in(e2.info, epochs.crs))
             except SubsidenceError as exc:
                 self.crs_problem = str(exc)
                 self._fail("The epochs cannot be compared", exc)
