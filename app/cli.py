@@ -29,7 +29,7 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-class _ConsoleProgress:
+class ConsoleProgress:
     """Prints a progress line on stderr when the stage changes or every few seconds."""
 
     def __init__(self, enabled: bool, every_s: float = 2.0) -> None:
@@ -136,7 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ParameterError("--demo takes no epoch files and no --region")
     elif not (args.epoch1 and args.epoch2 and args.region):
         raise ParameterError("give EPOCH1 EPOCH2 and --region REGION (or --demo)")
-    progress = _ConsoleProgress(enabled=not args.quiet)
+    progress = ConsoleProgress(enabled=not args.quiet)
     with tempfile.TemporaryDirectory(prefix="subsidence-demo-") as tmp:
         if args.demo:
             progress(0.0, "Writing the synthetic demo scene")

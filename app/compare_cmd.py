@@ -45,7 +45,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``subsidence compare``."""
-    from app.cli import _ConsoleProgress
+    from app.cli import ConsoleProgress
     from core import comparison, evaluation
     from core.config import PipelineConfig
     from core.export import check_outputs
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     comp = comparison.compare(args.epoch1, args.epoch2, args.region, args.reference, variants,
                               config, model=args.model, crs=args.crs,
                               region_crs=args.region_crs, workers=args.workers,
-                              progress=_ConsoleProgress(enabled=not args.quiet))
+                              progress=ConsoleProgress(enabled=not args.quiet))
     comparison.write_comparison(args.out, comp, overwrite=args.overwrite)
     print("| " + " | ".join(evaluation.TABLE_HEADER) + " |")
     print("|---|---|---|---|---|")

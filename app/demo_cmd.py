@@ -49,7 +49,7 @@ def demo_spec(seed: int, size: float):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``subsidence demo``."""
-    from app.cli import _ConsoleProgress
+    from app.cli import ConsoleProgress
     from core import evaluation, pipeline
     from core.config import PipelineConfig
     from core.displacement import rethreshold
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         check_outputs(out / name, args.overwrite)
     check_outputs(out / "evaluation", args.overwrite, evaluation.output_names(len(variants)))
     check_outputs(out / "scene", args.overwrite, SCENE_FILES)
-    progress = _ConsoleProgress(enabled=not args.quiet)
+    progress = ConsoleProgress(enabled=not args.quiet)
     spec = demo_spec(args.seed, args.size)
     progress(0.0, f"Writing the synthetic scene (seed {spec.seed})")
     paths = write_scene(out / "scene", spec)

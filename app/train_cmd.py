@@ -80,7 +80,7 @@ def _images(args, config, progress):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``subsidence train``."""
-    from app.cli import _ConsoleProgress
+    from app.cli import ConsoleProgress
     from core.config import PipelineConfig
     from core.errors import ParameterError
     from core.progress import Progress
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
             f"and {args.validation_synthetic}")
     tconfig = TrainingConfig(**{f.name: getattr(args, f.name) for f in fields(TrainingConfig)})
     config = PipelineConfig()
-    progress = _ConsoleProgress(enabled=not args.quiet, every_s=30.0)
+    progress = ConsoleProgress(enabled=not args.quiet, every_s=30.0)
     train_images, val_images, seeds = _images(args, config, Progress.of(progress))
     result = train(train_images, val_images, args.out, tconfig, config, resume=args.resume,
                    metadata={"data": "synthetic scenes (core.synthetic.SceneSpec.random)",
