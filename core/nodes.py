@@ -217,6 +217,23 @@ def read_region(source: str | Path, target_crs: CRS | None,
     return Region(geom, target_crs, label, tuple(warnings))
 
 
+def region_geojson(geometry: BaseGeometry, crs: CRS | None, properties: dict) -> dict:
+    """A region as a GeoJSON FeatureCollection that :func:`read_region` reads back.
+
+    An EPSG CRS is named in the legacy ``crs`` member, as QGIS writes it, so the
+    projected coordinates are not taken for RFC 7946 lon/lat.
+    """
+    from core.crs import epsg_code
+
+    data = {"type": "FeatureCollection",
+            "features": [{"type": "Feature", "properties": properties,
+                          "geometry": shapely.geometry.mapping(geometry)}]}
+    code = epsg_code(crs) if crs is not None else None
+    if code is not None:
+        data["crs"] = {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{code}"}}
+    return data
+
+
 @dataclass(frozen=True)
 class NodeGrid:
     """Nodes of a regular lattice inside a region.

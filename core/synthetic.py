@@ -29,9 +29,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import shapely
 from pyproj import CRS
 
 from core.errors import OutputError, ParameterError
+from core.nodes import region_geojson
 
 #: Land covers: canopy height range (m), share of points reaching the ground,
 #: whether the field has tramlines, and how much more often matching fails.
@@ -459,14 +461,8 @@ def write_scene(folder: Path, spec: SceneSpec, compress: bool = True) -> dict[st
              "region": folder / "region.geojson", "truth": folder / "truth.json"}
     for epoch in (1, 2):
         write_las(paths[f"epoch{epoch}"], *scene.points(epoch), spec.crs)
-    x0, y0 = spec.origin
-    ring = [[x0, y0], [x0 + spec.size, y0], [x0 + spec.size, y0 + spec.size],
-            [x0, y0 + spec.size], [x0, y0]]
-    epsg = CRS.from_user_input(spec.crs).to_epsg()
-    region = {"type": "FeatureCollection",
-              "crs": {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{epsg}"}},
-              "features": [{"type": "Feature", "properties": {"name": "synthetic region"},
-                            "geometry": {"type": "Polygon", "coordinates": [ring]}}]}
+    region = region_geojson(shapely.from_wkt(spec.region_wkt), CRS.from_user_input(spec.crs),
+                            {"name": "synthetic region"})
     paths["region"].write_text(json.dumps(region), encoding="utf-8")
     truth = {"spec": asdict(spec), "basin_centre": list(scene.basin_centre),
              "covers": [[COVER_NAMES[c] for c in row] for row in scene.cover]}

@@ -34,12 +34,12 @@ from app.gui.statistics import DisplacementSummary, summarize
 from app.gui.worker import JobRunner
 from core import reading
 from core.config import METHODS, PipelineConfig
-from core.crs import describe, epsg_code
+from core.crs import describe
 from core.displacement import Displacement, check_ulim, rethreshold
 from core.errors import CRSError, EmptyDataError, OutputError, SubsidenceError
 from core.evaluation import (Evaluation, Reference, Variant, default_label, evaluate,
                              load_reference, rank_variants)
-from core.nodes import NodeGrid, Region, make_nodes, read_region
+from core.nodes import NodeGrid, Region, make_nodes, read_region, region_geojson
 from core.pipeline import check_epoch_overlap
 from core.progress import Progress
 
@@ -464,13 +464,8 @@ class ViewModel(QObject):
         if self.region is None:
             self.notice.emit("There is no region to save")
             return False
-        data = {"type": "FeatureCollection",
-                "features": [{"type": "Feature", "properties": {"source": self.region_source},
-                              "geometry": shapely.geometry.mapping(self.region.geometry)}]}
-        code = epsg_code(self.working_crs) if self.working_crs is not None else None
-        if code is not None:
-            data["crs"] = {"type": "name",
-                           "properties": {"name": f"urn:ogc:def:crs:EPSG::{code}"}}
+        data = region_geojson(self.region.geometry, self.working_crs,
+                              {"source": self.region_source})
         text = json.dumps(data, indent=1)
         path = Path(path)
         try:
