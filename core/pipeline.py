@@ -22,7 +22,7 @@ import numpy as np
 from pyproj import CRS
 
 import core
-from core import reading
+from core import gridding, reading
 from core.config import PipelineConfig
 from core.displacement import Displacement, EpochCells, baseline_displacement, unet_displacement
 from core.errors import EmptyDataError, ModelError, ParameterError
@@ -30,9 +30,9 @@ from core.grid import GridSpec
 from core.gridding import UniAccumulator
 from core.nodes import NodeGrid, NodeSquares, Region, make_nodes, read_region
 from core.progress import CancelCheck, Progress, ProgressCallback
-from core.tiling import (BYTES_PER_CELL, DEFAULT_TILE_SIZE, DENSE_BYTES_PER_CELL, UNTILED_BUDGET, FileStore,
-                         MemorySource, Tiling, check_scratch_space, merge, peak_rss, plan_tiles,
-                         run_tiles, tile_tasks)
+from core.tiling import (BYTES_PER_CELL, DEFAULT_TILE_SIZE, DENSE_BYTES_PER_CELL,
+                         UNTILED_BUDGET, FileStore, MemorySource, Tile, Tiling,
+                         check_scratch_space, merge, peak_rss, plan_tiles, run_tiles, tile_tasks)
 
 log = logging.getLogger(__name__)
 
@@ -253,21 +253,27 @@ def _grid_epoch(info, epoch_crs, grid: GridSpec, config: PipelineConfig, progres
     """
     acc = UniAccumulator(grid) if store is None else store
     kept = []
-    for x, y, z in reading.read_points(info, bbox=grid.bounds, target_crs=epoch_crs,
-                                       chunk_points=config.chunk_points,
-                                       progress=progress):
-        flat = acc.cell_index(x, y)
-        acc.add(z, flat)
-        if keep_all:
+    if keep_all:
+        for x, y, z in reading.read_points(info, bbox=grid.bounds, target_crs=epoch_crs,
+                                           chunk_points=config.chunk_points,
+                                           progress=progress):
+            acc.add(z, acc.cell_index(x, y))
             kept.append((x, y, z))
-        elif owner is not None:
-            who = owners_of(owner, flat)
-            keep = who >= 0
-            kept.append((who[keep], z[keep]))
+    else:
+        # Without the coordinates, cells come straight from the stored integers.
+        for flat, z in gridding.cloud_cells(info, grid, target_crs=epoch_crs,
+                                            chunk_points=config.chunk_points,
+                                            progress=progress):
+            acc.add(z, flat)
+            if owner is not None:
+                who = owners_of(owner, flat)
+                keep = who >= 0
+                kept.append((who[keep], z[keep]))
     if store is None:
         uni = acc.result()
         source, on_grid, empty = MemorySource(uni.z.values, grid), uni.points, uni.empty
     else:
+        store.finish()
         source, on_grid, empty = store.source, store.points, None
     if on_grid == 0:
         raise EmptyDataError(f"{label}: no point falls inside the region's raster {_box(grid.bounds)}")
@@ -399,26 +405,35 @@ class UNetOutput:
     tiling: dict
 
 
+def plan_unet_tiles(nodes: NodeGrid, grid: GridSpec, config: PipelineConfig, tiling: Tiling,
+                    dense: float | None = None) -> list[Tile]:
+    """The tiles of a U-Net run; refused, before any reading, when they would not fit in memory."""
+    tiles = plan_tiles(nodes, grid, config, tiling.tile_size, tiling.halo)
+    if tiles:
+        largest = max(tiles, key=lambda t: t.window.nrows * t.window.ncols).window
+        _check_memory(largest, config, min(tiling.worker_count, len(tiles)), dense is not None)
+    return tiles
+
+
 def unet_tiles(prep: Prepared, config: PipelineConfig, loaded, device, progress: Progress,
                timer: Timer, tiling: Tiling | None = None, model_path: Path | None = None,
-               dense: float | None = None) -> UNetOutput:
+               dense: float | None = None, tiles: list[Tile] | None = None) -> UNetOutput:
     """Outliers, smoothing and inference of both epochs, tile by tile, then node medians (2.1).
 
     ``tiling`` (default: one tile, in this process) says how the nodes are cut
     and where tiles run; parallel workers load ``model_path``. ``dense`` (a
-    block side in metres) adds dense mode's displacement raster.
+    block side in metres) adds dense mode's displacement raster. ``tiles``
+    are those of :func:`plan_unet_tiles` (planned here when not given).
     """
     from core.tiling import merge_dense
 
     tiling = tiling or Tiling()
-    tiles = plan_tiles(prep.nodes, prep.grid, config, tiling.tile_size, tiling.halo)
+    if tiles is None:
+        tiles = plan_unet_tiles(prep.nodes, prep.grid, config, tiling, dense)
     workers = min(tiling.worker_count, len(tiles))
     parallel = tiling.scheduler is not None or workers > 1
     if parallel and model_path is None:
         raise ParameterError("parallel tiles need the model's checkpoint path")
-    if len(tiles) > 1:
-        largest = max(tiles, key=lambda t: t.window.nrows * t.window.ncols).window
-        _check_memory(largest, config, workers, dense is not None)
     log.info("%d tile(s) of %s m, %d worker(s)", len(tiles), tiling.tile_size or "one", workers)
     tasks = tile_tasks(tiles, prep.nodes, prep.sources, config, dense)
     if parallel:
@@ -521,15 +536,12 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
         checked = check_inputs(epoch1, epoch2, region, config, crs=crs, region_crs=region_crs,
                                margin=filter_margin(config, params) if params else None,
                                check_memory=method != "unet")
-        loaded = device = None
-        tiled = None
+        loaded = device = tiled = tiles = None
         if method == "unet":
-            grid = checked[4]
-            tile_size = tile_size_for(grid, config, tiling)
-            tiling = replace(tiling, tile_size=tile_size)
-            if tile_size is None:
-                _check_memory(grid, config, dense=dense is not None)
-            else:
+            nodes, grid = checked[3], checked[4]
+            tiling = replace(tiling, tile_size=tile_size_for(grid, config, tiling))
+            tiles = plan_unet_tiles(nodes, grid, config, tiling, dense)
+            if tiling.tile_size is not None:
                 tiled = Path(tiling.scratch or tempfile.gettempdir())
                 check_scratch_space(tiled, grid)
             loaded, device = load_model(model, config)
@@ -549,7 +561,7 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
         if method == "unet":
             model_path = Path(model) if model else DEFAULT_MODEL
             output = unet_tiles(prep, config, loaded, device, rest, timer, tiling, model_path,
-                                dense)
+                                dense, tiles)
             result, dense_result, tiling_record = output.displacement, output.dense, output.tiling
             model_record = {"path": str(model_path), **loaded.identity,
                             "architecture": loaded.architecture,

@@ -111,6 +111,32 @@ def _crs(wkt: str | None) -> CRS | None:
     return CRS.from_wkt(wkt) if wkt else None
 
 
+def _read_saved(path: Path, what: str, fmt: str, version: int
+                ) -> tuple[dict, dict[str, np.ndarray]]:
+    """Metadata and arrays of a saved ``.npz`` of format ``fmt`` and ``version``.
+
+    Raises :class:`MissingFileError` or a one-line :class:`InputFileError`
+    naming ``what`` ("result", "comparison") when the file is absent,
+    unreadable, without metadata, or of another format or version.
+    """
+    if not path.exists():
+        raise MissingFileError(f"{path}: saved {what} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise InputFileError(f"{path}: not a readable saved {what} ({exc})") from None
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise InputFileError(f"{path}: the saved {what} has no readable metadata ({exc})") from None
+    if meta.get("format") != fmt or meta.get("version") != version:
+        raise InputFileError(
+            f"{path}: expected a {fmt} file of version {version}, got "
+            f"{meta.get('format')!r} version {meta.get('version')!r}")
+    return meta, arrays
+
+
 def load_result(path: str | Path) -> RunResult:
     """Read a result written by :func:`write_result`, rebuilding the re-threshold cache.
 
@@ -122,21 +148,7 @@ def load_result(path: str | Path) -> RunResult:
         The file is not a readable result of this format and version.
     """
     path = Path(path)
-    if not path.exists():
-        raise MissingFileError(f"{path}: saved result does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise InputFileError(f"{path}: not a readable saved result ({exc})") from None
-    try:
-        meta = json.loads(str(arrays.pop("meta")))
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise InputFileError(f"{path}: the saved result has no readable metadata ({exc})") from None
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise InputFileError(
-            f"{path}: expected a {FORMAT} file of version {VERSION}, got "
-            f"{meta.get('format')!r} version {meta.get('version')!r}")
+    meta, arrays = _read_saved(path, "result", FORMAT, VERSION)
     try:
         return _rebuild(meta, arrays)
     except (KeyError, TypeError, ValueError, ParameterError) as exc:
@@ -322,18 +334,7 @@ def load_comparison(path: str | Path) -> SavedComparison:
         The file is not a readable comparison of this format and version.
     """
     path = Path(path)
-    if not path.exists():
-        raise MissingFileError(f"{path}: saved comparison does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
-        meta = json.loads(str(arrays.pop("meta")))
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        raise InputFileError(f"{path}: not a readable saved comparison ({exc})") from None
-    if meta.get("format") != COMPARISON_FORMAT or meta.get("version") != COMPARISON_VERSION:
-        raise InputFileError(
-            f"{path}: expected a {COMPARISON_FORMAT} file of version {COMPARISON_VERSION}, "
-            f"got {meta.get('format')!r} version {meta.get('version')!r}")
+    meta, arrays = _read_saved(path, "comparison", COMPARISON_FORMAT, COMPARISON_VERSION)
     try:
         return _rebuild_comparison(meta, arrays)
     except (KeyError, TypeError, ValueError, ParameterError) as exc:

@@ -41,7 +41,6 @@ import numpy as np
 from core.config import PipelineConfig
 from core.errors import OutputError, ParameterError
 from core.grid import GridSpec, Raster
-from core.gridding import UniAccumulator
 from core.nodes import NodeGrid, NodeSquares
 from core.progress import Progress
 
@@ -239,24 +238,21 @@ class FileStore:
             for start in range(0, grid.nrows, rows):
                 f.write(block[:min(rows, grid.nrows - start)].tobytes())
 
-    #: Flat cell index of points on the grid, as the in-memory accumulator computes it.
-    cell_index = UniAccumulator.cell_index
-
-    @property
-    def grid(self) -> GridSpec:
-        """The raster being filled."""
-        return self.source.grid
-
     def add(self, z: np.ndarray, flat: np.ndarray) -> None:
         """Fold points with flat cell indices ``flat`` (``-1`` for off the grid)."""
         keep = flat >= 0
         mapped = self.source._map("r+")
         try:
             np.minimum.at(mapped.reshape(-1), flat[keep], z[keep])
-            mapped.flush()
         finally:
+            # Unmapping leaves the writes in the page cache; :meth:`finish` syncs them once.
             del mapped
         self.points += int(np.count_nonzero(keep))
+
+    def finish(self) -> None:
+        """Write the raster through to the disk, for workers that read it over a network."""
+        with open(self.source.path, "rb+") as f:
+            os.fsync(f.fileno())
 
     def empty_fraction(self) -> float:
         """Share of the grid's cells that received no point."""

@@ -147,8 +147,10 @@ def test_file_store_holds_the_same_lowest_points_as_memory(tmp_path):
     z = rng.normal(200.0, 1.0, 5000)
     memory, store = UniAccumulator(grid), FileStore(tmp_path / "uni.f64", grid)
     for part in np.array_split(np.arange(x.size), 3):
-        memory.add(z[part], memory.cell_index(x[part], y[part]))
-        store.add(z[part], store.cell_index(x[part], y[part]))
+        flat = memory.cell_index(x[part], y[part])
+        memory.add(z[part], flat)
+        store.add(z[part], flat)
+    store.finish()
     uni = memory.result()
     np.testing.assert_array_equal(store.source.window(grid), uni.z.values)
     assert store.points == uni.points
@@ -293,3 +295,20 @@ def test_sigterm_unwinds_a_cli_run_and_leaves_no_scratch_files(scene, tmp_path):
     assert "interrupted" in err
     assert list(scratch.iterdir()) == []
     assert not (tmp_path / "out" / "run.json").exists()
+
+
+def test_tiles_too_large_for_memory_are_refused_before_any_point_is_read(bare_pair, monkeypatch,
+                                                                         tmp_path):
+    from core import gridding, reading
+
+    def no_reading(*args, **kwargs):
+        raise AssertionError("points were read before the memory check")
+
+    for module, name in ((gridding, "cloud_cells"), (reading, "read_points"),
+                         (reading, "read_records")):
+        monkeypatch.setattr(module, name, no_reading)
+    monkeypatch.setattr(pipeline, "_available_memory", lambda: 10 * 2**20)
+    with pytest.raises(ParameterError, match="2 parallel tiles need .* fewer --workers"):
+        pipeline.run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"], CONFIG,
+                     tiling=Tiling(tile_size=10.0, workers=2, scratch=tmp_path))
+    assert list(tmp_path.iterdir()) == []
