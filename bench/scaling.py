@@ -59,7 +59,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--untiled-up-to", type=float, default=4.0,
                         help="largest area (ha) also run untiled")
-    parser.add_argument("--keep", type=Path, help="folder to keep the scenes in")
+    parser.add_argument("--keep", type=Path,
+                        help="folder to keep the scenes in (scenes already there are reused)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -68,9 +69,11 @@ def main() -> None:
             size = float(np.sqrt(ha * 10_000))
             spec = SceneSpec(seed=7, size=size, margin=12.0, density=args.density,
                              basin_radius=max(60.0, size / 2))
-            folder = root / f"{ha:g}ha"
-            paths = write_scene(folder, spec, compress=False)
-            paths = {k: paths[k] for k in ("epoch1", "epoch2", "region")}
+            folder = root / f"scene{ha:g}ha"
+            paths = {"epoch1": folder / "epoch1.las", "epoch2": folder / "epoch2.las",
+                     "region": folder / "region.geojson"}
+            if not all(p.exists() for p in paths.values()):
+                write_scene(folder, spec, compress=False)
             tiled = _run_once(paths, {"tile_size": args.tile_size, "workers": args.workers,
                                       "scratch": str(folder)}, folder / "tiled")
             runs = [("tiled", tiled)]

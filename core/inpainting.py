@@ -246,25 +246,31 @@ def _solve_sparse(units: np.ndarray, comp: np.ndarray, rows: np.ndarray, cols: n
     vals[:n] = deg[units]
     A = sp.csr_matrix((vals, (i, j)), shape=(n, n))
     levels, coarsest = _hierarchy(A, comp[units], rows[units], cols[units])
-
-    def vcycle(r: np.ndarray, k: int = 0) -> np.ndarray:
-        # One damped-Jacobi sweep before and after the coarse correction: a
-        # symmetric cycle, as CG needs of its preconditioner.
-        if k == len(levels):
-            return coarsest.solve(r)
-        lv = levels[k]
-        z = lv.jacobi * r
-        z += lv.P @ vcycle(lv.R @ (r - lv.A @ z), k + 1)
-        z += lv.jacobi * (r - lv.A @ z)
-        return z
-
-    M = LinearOperator((n, n), matvec=vcycle, dtype=np.float64)
+    # A module-level cycle, not a recursive closure: a closure that refers to
+    # itself is a reference cycle, which kept the whole hierarchy alive until
+    # the garbage collector's next full pass, tile after tile.
+    M = LinearOperator((n, n), matvec=lambda r: _vcycle(levels, coarsest, r), dtype=np.float64)
     # CG's status is not checked: A is positive definite (every component
     # touches a known cell) and so is the cycle, and the cycle keeps the
     # iteration count near 20-30 whatever the hole's size, far below CG's cap
     # of 10 n iterations.
     sol, _ = cg(A, b[units], rtol=_RTOL, atol=0.0, M=M)
     return sol
+
+
+def _vcycle(levels: list, coarsest, r: np.ndarray, k: int = 0) -> np.ndarray:
+    """One multigrid V-cycle of :func:`_hierarchy`'s levels from level ``k``.
+
+    One damped-Jacobi sweep before and after the coarse correction: a
+    symmetric cycle, as CG needs of its preconditioner.
+    """
+    if k == len(levels):
+        return coarsest.solve(r)
+    lv = levels[k]
+    z = lv.jacobi * r
+    z += lv.P @ _vcycle(levels, coarsest, lv.R @ (r - lv.A @ z), k + 1)
+    z += lv.jacobi * (r - lv.A @ z)
+    return z
 
 
 def _hierarchy(A: sp.csr_matrix, comp: np.ndarray, rows: np.ndarray,

@@ -31,7 +31,7 @@ from core.gridding import UniAccumulator
 from core.nodes import NodeGrid, NodeSquares, Region, make_nodes, read_region
 from core.progress import CancelCheck, Progress, ProgressCallback
 from core.tiling import (BYTES_PER_CELL, DEFAULT_TILE_SIZE, DENSE_BYTES_PER_CELL,
-                         UNTILED_BUDGET, FileStore, MemorySource, Tile, Tiling,
+                         UNTILED_BUDGET, CloudSource, FileStore, MemorySource, Tile, Tiling,
                          check_scratch_space, merge, peak_rss, plan_tiles, run_tiles, tile_tasks)
 
 log = logging.getLogger(__name__)
@@ -72,17 +72,13 @@ class Timer:
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
 
+    @contextlib.contextmanager
     def __call__(self, name: str):
-        timer = self
-
-        class _Stage:
-            def __enter__(self):
-                self.t0 = time.perf_counter()
-
-            def __exit__(self, *exc):
-                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self.t0
-
-        return _Stage()
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
 
 
 def versions() -> dict[str, str]:
@@ -361,8 +357,9 @@ def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: P
     """Read both epochs onto the grid of :func:`check_inputs`.
 
     ``collect`` is ``"squares"`` (points in node squares), ``"all"`` or ``None``.
-    With a ``scratch`` folder, ``uni`` goes to files there instead of memory
-    (U-Net only, ``collect=None``).
+    With a ``scratch`` folder (tiled U-Net runs, ``collect=None``), ``uni``
+    goes to files there instead of memory, and COPC epochs are not read here
+    at all: each tile reads its window from the file (:class:`CloudSource`).
     """
     infos, epochs, reg, nodes, grid = checked
     log.info("%d nodes in a %d x %d cell raster (%s)", len(nodes), grid.nrows, grid.ncols,
@@ -373,6 +370,10 @@ def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: P
     owner = squares.owner() if collect == "squares" else None
     sources, stats, cells, points = [], [], [], []
     for i, info in enumerate(infos, start=1):
+        if scratch is not None and info.copc:
+            sources.append(_copc_source(info, epochs.crs, grid, config, f"epoch {i}"))
+            stats.append({"read_per_tile": True})
+            continue
         store = None if scratch is None else FileStore(Path(scratch) / f"uni{i}.f64", grid)
         with timer(f"grid_epoch{i}"):
             source, stat, empty, pts = _grid_epoch(
@@ -385,6 +386,15 @@ def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: P
             cells.append((squares.take(~empty, False)).sum(axis=1))
     return Prepared(infos, epochs, reg, nodes, grid, squares, tuple(sources), tuple(stats),
                     tuple(cells) if cells else None, tuple(points) if collect else None)
+
+
+def _copc_source(info, epoch_crs, grid: GridSpec, config: PipelineConfig,
+                 label: str) -> CloudSource:
+    """A COPC epoch to be read tile by tile, refused now if no point can reach the grid."""
+    if reading.copc_points_in(info, grid.bounds, epoch_crs) == 0:
+        raise EmptyDataError(f"{label} ({info.path}): no point falls inside the region's "
+                             f"raster {_box(grid.bounds)}")
+    return CloudSource(info, epoch_crs, config.chunk_points)
 
 
 @dataclass(frozen=True)
@@ -543,7 +553,7 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
             tiles = plan_unet_tiles(nodes, grid, config, tiling, dense)
             if tiling.tile_size is not None:
                 tiled = Path(tiling.scratch or tempfile.gettempdir())
-                check_scratch_space(tiled, grid)
+                check_scratch_space(tiled, grid, epochs=sum(not i.copc for i in checked[0]))
             loaded, device = load_model(model, config)
 
     collect = {"unet": None, "none": "squares"}.get(method, "all")

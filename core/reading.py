@@ -489,6 +489,32 @@ def read_records(info: CloudInfo, bbox: BBox | None = None, chunk_points: int = 
     return _kept_records(info, box, chunk_points, progress or Progress())
 
 
+def copc_points_in(info: CloudInfo, bbox: BBox, target_crs: CRS | None = None) -> int:
+    """Points of the COPC octree nodes a read of ``bbox`` would decode.
+
+    Reads only the hierarchy, so it is cheap: an upper bound of the points
+    inside the box (nodes reach beyond it), zero when none can be there.
+    ``bbox`` is in ``target_crs`` (the file's CRS when ``None``).
+
+    Raises
+    ------
+    ParameterError
+        ``info`` is not a COPC file, or ``bbox`` is malformed.
+    PointCloudFormatError
+        The hierarchy cannot be read or points outside the file.
+    """
+    if not info.copc:
+        raise ParameterError(f"{info.path}: not a COPC file, so it has no octree to count")
+    box = _check_bbox(bbox)
+    if needs_reprojection(info, target_crs):
+        box = _box_in_source(box, target_crs, info.horizontal_crs)
+        if box is None:
+            return info.point_count
+    raw = _read_raw_header(info.path)
+    with _open_reader(info.path, copc=True) as reader:
+        return sum(node.point_count for node in _copc_nodes(reader, info, box, raw.size))
+
+
 def needs_reprojection(info: CloudInfo, target_crs: CRS | None) -> bool:
     """Whether reading ``info`` into ``target_crs`` reprojects X/Y.
 

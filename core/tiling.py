@@ -16,11 +16,12 @@ narrower than the halo; the large-gap solver's tolerance (1e-10 relative)
 bounds the remaining difference to well below a micrometre.
 
 Epochs reach the tiles through *sources*: an in-memory ``uni`` (one read of
-a small survey, or :func:`core.comparison.compare`), or a scratch file on
+a small survey, or :func:`core.comparison.compare`), a scratch file on
 disk holding the survey's ``uni`` raster, filled in one streaming pass per
-epoch and read back one window at a time, so peak memory is set by the tile
-size and not by the survey size. Tiles run in this process, in a pool of
-worker processes, or as Dask tasks.
+epoch and read back one window at a time, or, for COPC files, the file
+itself, each window gridded from the octree nodes it overlaps. Either way
+peak memory is set by the tile size and not by the survey size. Tiles run
+in this process, in a pool of worker processes, or as Dask tasks.
 """
 
 from __future__ import annotations
@@ -37,9 +38,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pyproj import CRS
 
+from core import gridding, reading
 from core.config import PipelineConfig
-from core.errors import OutputError, ParameterError
+from core.errors import EmptyDataError, OutputError, ParameterError
 from core.grid import GridSpec, Raster
 from core.nodes import NodeGrid, NodeSquares
 from core.progress import Progress
@@ -187,7 +190,7 @@ class MemorySource:
     values: np.ndarray
     grid: GridSpec
 
-    def window(self, window: GridSpec) -> np.ndarray:
+    def window(self, window: GridSpec, progress: Progress | None = None) -> np.ndarray:
         """A copy of the window's cells."""
         return self.values[window_slices(self.grid, window)].copy()
 
@@ -207,7 +210,7 @@ class FileSource:
     def _map(self, mode: str) -> np.memmap:
         return np.memmap(self.path, dtype=np.float64, mode=mode, shape=self.grid.shape)
 
-    def window(self, window: GridSpec) -> np.ndarray:
+    def window(self, window: GridSpec, progress: Progress | None = None) -> np.ndarray:
         """A copy of the window's cells, ``NaN`` where empty."""
         mapped = self._map("r")
         try:
@@ -216,6 +219,37 @@ class FileSource:
             del mapped
         out[np.isinf(out)] = np.nan
         return out
+
+
+@dataclass(frozen=True)
+class CloudSource:
+    """An epoch read from its COPC file one window at a time, with no scratch raster.
+
+    Each window decodes only the octree nodes that overlap it (laspy's COPC
+    hierarchy), so a worker reads its own tile straight from the file and the
+    survey is never gridded as a whole. Only the file's description travels
+    to worker processes.
+    """
+
+    info: reading.CloudInfo
+    target_crs: CRS | None
+    chunk_points: int
+
+    def window(self, window: GridSpec, progress: Progress | None = None) -> np.ndarray:
+        """The window's lowest point per cell, ``NaN`` where empty.
+
+        ``progress`` is stepped (and its cancel check made) once per chunk.
+        """
+        zmin = np.full(window.nrows * window.ncols, np.inf)
+        try:
+            for flat, z in gridding.cloud_cells(self.info, window, target_crs=self.target_crs,
+                                                chunk_points=self.chunk_points,
+                                                progress=progress):
+                np.minimum.at(zmin, flat, z)
+        except EmptyDataError:
+            pass  # No point in this window: an empty tile, not an empty survey.
+        zmin[np.isinf(zmin)] = np.nan
+        return zmin.reshape(window.shape)
 
 
 class FileStore:
@@ -462,9 +496,20 @@ class TileTask:
     config: PipelineConfig
     dense: float | None = None
 
-    def rasters(self) -> tuple[np.ndarray, np.ndarray]:
-        """The window's raw ``uni`` of each epoch."""
-        return tuple(s.window(self.tile.window) for s in self.sources)
+    def rasters(self, progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The window's raw ``uni`` of each epoch (``progress`` as for the sources)."""
+        return tuple(s.window(self.tile.window, progress) for s in self.sources)
+
+    def run(self, model, device, progress: Progress) -> TileResult:
+        """Read the window of each epoch and process the tile (:func:`process_tile`)."""
+        progress.step(0.0, f"Reading tile {self.tile.index + 1}")
+        t0 = time.perf_counter()
+        rasters = self.rasters(progress.sub(0.0, 0.0))
+        seconds = time.perf_counter() - t0
+        result = process_tile(self.tile, self.nodes, rasters, self.config, model, device,
+                              progress, self.dense)
+        result.seconds["read_windows"] = seconds
+        return result
 
     def detached(self) -> TileTask:
         """This task with in-memory sources cut to its window, to send to a worker."""
@@ -506,8 +551,7 @@ def _worker_model(model_path: str, config: PipelineConfig, threads: int | None):
 def _run_in_worker(task: TileTask) -> TileResult:
     cancel = _WORKER.get("cancel")
     progress = Progress.of(None, cancel.is_set if cancel is not None else None)
-    return process_tile(task.tile, task.nodes, task.rasters(), task.config,
-                        _WORKER["model"], _WORKER["device"], progress, task.dense)
+    return task.run(_WORKER["model"], _WORKER["device"], progress)
 
 
 def _run_on_dask(task: TileTask, model_path: str, threads: int | None,
@@ -520,8 +564,7 @@ def _run_on_dask(task: TileTask, model_path: str, threads: int | None,
         return bool(flag.get(timeout=5))
 
     model, device = _worker_model(model_path, task.config, threads)
-    return process_tile(task.tile, task.nodes, task.rasters(), task.config, model, device,
-                        Progress.of(None, cancelled), task.dense)
+    return task.run(model, device, Progress.of(None, cancelled))
 
 
 def run_tiles(tasks: list[TileTask], tiling: Tiling, progress: Progress, *,
@@ -541,8 +584,7 @@ def run_tiles(tasks: list[TileTask], tiling: Tiling, progress: Progress, *,
         results = []
         for i, task in enumerate(tasks):
             sub = progress.sub(i / len(tasks), (i + 1) / len(tasks))
-            results.append(process_tile(task.tile, task.nodes, task.rasters(), task.config,
-                                        model, device, sub, task.dense))
+            results.append(task.run(model, device, sub))
         return results
     return _run_processes(tasks, workers, progress, model_path)
 

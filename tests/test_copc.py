@@ -14,10 +14,11 @@ import pytest
 from pyproj import CRS
 
 from core import gridding
-from core.errors import CancelledError, EmptyDataError, PointCloudFormatError, SubsidenceError
+from core.errors import (CancelledError, EmptyDataError, ParameterError, PointCloudFormatError,
+                         SubsidenceError)
 from core.grid import GridSpec
 from core.progress import Progress
-from core.reading import inspect_cloud, read_points
+from core.reading import copc_points_in, inspect_cloud, read_points
 from tests.conftest import shared
 
 #: The two COPC files of the shared collection; lone-star's WKT says geocentric but
@@ -153,6 +154,25 @@ def test_box_outside_a_copc_is_empty_and_names_the_header_extent():
         list(read_points(info, bbox=(0.0, 0.0, 10.0, 10.0)))
 
 
+def test_octree_count_bounds_the_points_a_box_read_returns(monkeypatch):
+    info = _info("lone-star")
+    xmin, ymin, _, xmax, ymax, _ = info.bounds
+    box = (xmin + 5.0, ymin + 5.0, xmin + 15.0, ymin + 12.0)
+    spy = _DecodeSpy(monkeypatch)
+    inside = len(_read_all(info, bbox=box)[0])
+    # The count is that of the nodes the read decodes, from the hierarchy alone.
+    assert copc_points_in(info, box) == spy.points
+    assert inside <= spy.points < info.point_count
+    assert copc_points_in(info, (xmin, ymin, xmax, ymax)) == info.point_count
+    assert copc_points_in(info, (0.0, 0.0, 10.0, 10.0)) == 0
+
+
+def test_octree_count_of_a_plain_file_is_refused():
+    info = inspect_cloud(shared("format_edge_cases/laspy/simple1_4.las"))
+    with pytest.raises(ParameterError, match="simple1_4.las: not a COPC file"):
+        copc_points_in(info, (0.0, 0.0, 1.0, 1.0))
+
+
 def _copy(tmp_path: Path, data: bytes, name: str) -> Path:
     path = tmp_path / name
     path.write_bytes(data)
@@ -232,7 +252,7 @@ def test_hierarchy_page_pointer_going_nowhere_does_not_hang(tmp_path, target):
     offset = len(data) + 10 if target == "beyond the end" else _hierarchy(data)[0]
     path = _copy(tmp_path, _page_pointer(data, offset), "damaged.copc.laz")
     # In a child process so that a regression shows as a timeout, not a stuck test run.
-    code = ("import sys; from core.reading import inspect_cloud, read_points\n"
+    code = ("import sys; from core.reading import copc_points_in, inspect_cloud, read_points\n"
             "from core.errors import PointCloudFormatError\n"
             "info = inspect_cloud(sys.argv[1]); b = info.bounds\n"
             "try:\n    list(read_points(info, bbox=(b[0], b[1], b[3], b[4])))\n"

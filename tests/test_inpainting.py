@@ -121,6 +121,24 @@ def test_large_random_mask_is_harmonic():
     assert np.abs(laplace_residual(out)[missing]).max() < 1e-8
 
 
+def test_the_multigrid_solver_leaves_nothing_for_the_garbage_collector():
+    """A large gap's hierarchy is freed when the fill returns, not at the next
+    full collection: tile after tile, such leftovers piled up in memory."""
+    import gc
+
+    rng = np.random.default_rng(3)
+    a = rng.uniform(100, 110, (200, 200))
+    missing = np.zeros(a.shape, dtype=bool)
+    missing[40:160, 40:160] = True
+    gc.collect()
+    gc.disable()
+    try:
+        inpaint(a, missing)
+        assert gc.collect() == 0
+    finally:
+        gc.enable()
+
+
 @pytest.mark.parametrize("values, missing, match", [
     (np.zeros(5), None, "2-D"),
     (np.zeros((3, 3)), np.zeros((3, 4), dtype=bool), "shape"),

@@ -312,3 +312,97 @@ def test_tiles_too_large_for_memory_are_refused_before_any_point_is_read(bare_pa
         pipeline.run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"], CONFIG,
                      tiling=Tiling(tile_size=10.0, workers=2, scratch=tmp_path))
     assert list(tmp_path.iterdir()) == []
+
+
+#: Sparse ALS: three in four 5 cm cells are empty and the model, trained on
+#: photogrammetry, is unsure of it; these limits keep nodes to compare.
+COPC_CONFIG = replace(CONFIG, node_spacing=4.0, ulim=100.0, max_empty_fraction=0.9)
+
+
+@pytest.fixture(scope="module")
+def copc_pair(tmp_path_factory):
+    """The shared COPC (UTM 12N, 390 points/m²), a plain LAZ of the same points with Z
+    0.30 m lower, and a 12 x 16 m region inside the data with its 10 m margin."""
+    import laspy
+
+    from tests.conftest import shared
+
+    folder = tmp_path_factory.mktemp("copc")
+    copc = shared("format_edge_cases/pdal/lone-star.copc.laz")
+    las = laspy.read(copc)
+    # Same scales and offsets, so the stored X/Y and the cells are the COPC's;
+    # without the COPC records it is a plain LAZ, read in one streaming pass.
+    las.header.vlrs = [v for v in las.header.vlrs if v.user_id != "copc"]
+    las.evlrs = [v for v in las.evlrs if v.user_id != "copc"]
+    las.z = las.z - 0.30
+    plain = folder / "lowered.laz"
+    las.write(plain)
+    x0, y0 = las.header.mins[:2] + 10.0
+    region = folder / "region.wkt"
+    region.write_text(f"POLYGON (({x0} {y0}, {x0 + 12} {y0}, {x0 + 12} {y0 + 16}, "
+                      f"{x0} {y0 + 16}, {x0} {y0}))")
+    return copc, plain, region
+
+
+def test_copc_epochs_are_read_per_tile_without_scratch_rasters(copc_pair, tmp_path,
+                                                               monkeypatch):
+    from core import reading
+
+    copc, plain, region = copc_pair
+    config = COPC_CONFIG
+    whole = pipeline.run(copc, copc, region, config, crs="EPSG:32612",
+                         tiling=Tiling(tile_size=0))
+    windows = []
+    original = reading._copc_chunks
+
+    def spy(info, box, *args):
+        windows.append(box)
+        yield from original(info, box, *args)
+
+    monkeypatch.setattr(reading, "_copc_chunks", spy)
+    stores = []
+    monkeypatch.setattr(pipeline, "FileStore",
+                        lambda *a: stores.append(a) or FileStore(*a))
+    tiled = pipeline.run(copc, copc, region, config, crs="EPSG:32612",
+                         tiling=Tiling(tile_size=4.0, scratch=tmp_path))
+    tiles = tiled.record["tiling"]["tiles"]
+    assert tiles > 1 and len(windows) == 2 * tiles and stores == []
+    assert tiled.record["inputs"]["epoch1"]["read_per_tile"] is True
+    assert list(tmp_path.iterdir()) == []
+    ok = whole.displacement.status == "ok"
+    assert ok.sum() >= 6
+    # Identical epochs: every determined node moved by exactly nothing.
+    np.testing.assert_array_equal(whole.displacement.dz[ok], 0.0)
+    assert_same_nodes(whole.displacement, tiled.displacement)
+
+
+def test_copc_and_scratch_epochs_mix_and_a_known_shift_comes_back(copc_pair, tmp_path):
+    copc, plain, region = copc_pair
+    mixed = pipeline.run(copc, plain, region, COPC_CONFIG, crs="EPSG:32612",
+                         tiling=Tiling(tile_size=4.0, scratch=tmp_path)).displacement
+    ok = mixed.status == "ok"
+    assert ok.sum() >= 6
+    # hdgauss of the lowered cloud differs in the last float32 bit, the network's
+    # corrections by micrometres.
+    np.testing.assert_allclose(mixed.dz[ok], -0.30, rtol=0, atol=1e-5)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_copc_window_is_the_full_read_gridded_and_honours_cancel(copc_pair):
+    from core.reading import inspect_cloud
+    from core.tiling import CloudSource
+
+    copc, plain, region = copc_pair
+    info = inspect_cloud(copc, crs_override="EPSG:32612")
+    xmin, ymin = info.bounds[:2]
+    window = GridSpec.covering(xmin + 3.0, ymin + 4.0, xmin + 9.0, ymin + 7.0, 0.05)
+    full = UniAccumulator(window)
+    for x, y, z in pipeline.reading.read_points(info):
+        full.add(z, full.cell_index(x, y))
+    source = CloudSource(info, info.horizontal_crs, 20_000)
+    np.testing.assert_array_equal(source.window(window), full.result().z.values)
+    with pytest.raises(CancelledError):
+        source.window(window, pipeline.Progress.of(cancelled=lambda: True))
+    # A window beside the data is an empty tile, not an error.
+    beside = GridSpec.covering(xmin - 9.0, ymin - 9.0, xmin - 5.0, ymin - 5.0, 0.05)
+    assert np.isnan(source.window(beside)).all()
