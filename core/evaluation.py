@@ -40,6 +40,7 @@ from core.csvtable import read_csv_table
 from core.errors import (CRSError, EmptyDataError, InputFileError, MissingFileError,
                          ParameterError)
 from core.export import CSV_NAME, RECORD_NAME, write_atomically, write_record
+from core.grid import open_raster_file
 from core.nodes import NodeGrid
 
 log = logging.getLogger(__name__)
@@ -457,18 +458,11 @@ def reference_from_raster(path: str | Path, nodes: NodeGrid, crs: CRS | None) ->
     CRSError
         The raster is in another CRS.
     """
-    import rasterio
     from rasterio.errors import RasterioError
     from rasterio.windows import Window
 
     path = Path(path)
-    if not path.exists():
-        raise MissingFileError(f"{path}: reference raster does not exist")
-    try:
-        src = rasterio.open(path)
-    except RasterioError as exc:
-        raise InputFileError(f"{path}: cannot read reference raster ({exc})") from None
-    with src:
+    with open_raster_file(path, "reference raster") as src:
         _check_raster_crs(src.crs.to_wkt() if src.crs else None, crs, path)
         if src.count > 1:
             log.info("%s: %d bands; band 1 is the reference", path, src.count)

@@ -10,12 +10,13 @@ the northernmost row, as GeoTIFF expects.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from affine import Affine
 from pyproj import CRS
 
-from core.errors import ParameterError
+from core.errors import InputFileError, MissingFileError, ParameterError
 
 #: Fraction of a cell by which lattice indices are nudged up before flooring, so a
 #: coordinate printed as an exact multiple of ``res`` (e.g. 0.15 for 5 cm cells)
@@ -115,3 +116,21 @@ class Raster:
         if self.values.shape != self.grid.shape:
             raise ParameterError(
                 f"raster values have shape {self.values.shape}, grid expects {self.grid.shape}")
+
+
+def open_raster_file(path: Path, what: str):
+    """Open a raster file with rasterio; a missing or unreadable file is a one-line error.
+
+    ``what`` names the file in the message ("reference raster"). Returns the
+    open dataset, which the caller closes.
+    """
+    import rasterio
+    from rasterio.errors import RasterioError
+
+    if not path.exists():
+        raise MissingFileError(f"{path}: {what} does not exist")
+    try:
+        return rasterio.open(path)
+    except RasterioError as exc:
+        message = " ".join(str(exc).split())
+        raise InputFileError(f"{path}: cannot read {what} ({message})") from None

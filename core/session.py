@@ -111,13 +111,13 @@ def _crs(wkt: str | None) -> CRS | None:
     return CRS.from_wkt(wkt) if wkt else None
 
 
-def _read_saved(path: Path, what: str, fmt: str, version: int
-                ) -> tuple[dict, dict[str, np.ndarray]]:
-    """Metadata and arrays of a saved ``.npz`` of format ``fmt`` and ``version``.
+def _load_saved(path: Path, what: str, fmt: str, version: int, rebuild):
+    """``rebuild(meta, arrays)`` of a saved ``.npz`` of format ``fmt`` and ``version``.
 
     Raises :class:`MissingFileError` or a one-line :class:`InputFileError`
     naming ``what`` ("result", "comparison") when the file is absent,
-    unreadable, without metadata, or of another format or version.
+    unreadable, without metadata, of another format or version, or
+    incomplete.
     """
     if not path.exists():
         raise MissingFileError(f"{path}: saved {what} does not exist")
@@ -134,7 +134,11 @@ def _read_saved(path: Path, what: str, fmt: str, version: int
         raise InputFileError(
             f"{path}: expected a {fmt} file of version {version}, got "
             f"{meta.get('format')!r} version {meta.get('version')!r}")
-    return meta, arrays
+    try:
+        return rebuild(meta, arrays)
+    except (KeyError, TypeError, ValueError, ParameterError) as exc:
+        raise InputFileError(f"{path}: the saved {what} is incomplete or inconsistent "
+                             f"({type(exc).__name__}: {exc})") from None
 
 
 def load_result(path: str | Path) -> RunResult:
@@ -147,13 +151,7 @@ def load_result(path: str | Path) -> RunResult:
     InputFileError
         The file is not a readable result of this format and version.
     """
-    path = Path(path)
-    meta, arrays = _read_saved(path, "result", FORMAT, VERSION)
-    try:
-        return _rebuild(meta, arrays)
-    except (KeyError, TypeError, ValueError, ParameterError) as exc:
-        raise InputFileError(f"{path}: the saved result is incomplete or inconsistent "
-                             f"({type(exc).__name__}: {exc})") from None
+    return _load_saved(Path(path), "result", FORMAT, VERSION, _rebuild)
 
 
 def _config(values: dict) -> PipelineConfig:
@@ -333,13 +331,8 @@ def load_comparison(path: str | Path) -> SavedComparison:
     InputFileError
         The file is not a readable comparison of this format and version.
     """
-    path = Path(path)
-    meta, arrays = _read_saved(path, "comparison", COMPARISON_FORMAT, COMPARISON_VERSION)
-    try:
-        return _rebuild_comparison(meta, arrays)
-    except (KeyError, TypeError, ValueError, ParameterError) as exc:
-        raise InputFileError(f"{path}: the saved comparison is incomplete or inconsistent "
-                             f"({type(exc).__name__}: {exc})") from None
+    return _load_saved(Path(path), "comparison", COMPARISON_FORMAT, COMPARISON_VERSION,
+                       _rebuild_comparison)
 
 
 def _rebuild_comparison(meta: dict, arrays: dict[str, np.ndarray]) -> SavedComparison:

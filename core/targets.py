@@ -72,7 +72,7 @@ from core.crs import describe, same_horizontal, same_vertical_datum, split_crs
 from core.csvtable import read_csv_table
 from core.errors import (CancelledError, CRSError, EmptyDataError, InputFileError,
                          MissingFileError, ParameterError, PointCloudFormatError)
-from core.grid import GridSpec, Raster
+from core.grid import GridSpec, Raster, open_raster_file
 from core.progress import Progress
 from core.training import TrainingImage, image_from_rasters
 
@@ -540,15 +540,7 @@ def _open_raster(path: Path, work_crs: CRS | None, what: str, targets: TargetCon
 
     Returns ``(dataset, source_crs, destination_crs)`` as rasterio CRSs.
     """
-    import rasterio
-    from rasterio.errors import RasterioError
-
-    if not path.exists():
-        raise MissingFileError(f"{path}: {what} does not exist")
-    try:
-        src = rasterio.open(path)
-    except RasterioError as exc:
-        raise InputFileError(f"{path}: cannot read {what} ({_one_line(exc)})") from None
+    src = open_raster_file(path, what)
     try:
         pixel = max(abs(src.res[0]), abs(src.res[1]))
         if pixel > targets.max_raster_cell:
