@@ -161,8 +161,10 @@ def _metadata(args, targets, seeds, reports) -> dict:
     """What the checkpoint records about the training data."""
     data, meta = [], {"command": sys.argv}
     if seeds["train"] or seeds["validation"]:
+        from core.synthetic import GENERATOR_VERSION
+
         data.append("synthetic scenes (core.synthetic.SceneSpec.random)")
-        meta.update(scene_size_m=args.scene_size,
+        meta.update(scene_size_m=args.scene_size, generator_version=GENERATOR_VERSION,
                     train_seeds=[seeds["train"][0], seeds["train"][-1]] if seeds["train"] else [],
                     validation_seeds=([seeds["validation"][0], seeds["validation"][-1]]
                                       if seeds["validation"] else []))

@@ -66,7 +66,7 @@ _GROWTH = ((0.10, 0.35), (0.50, 1.00))
 _VEGETATED_FIRST = 0.3
 #: Changes whenever the same seed would draw a different scene, so caches of
 #: training images built from scenes are rebuilt.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 #: Cell of the rasters that hold holes and lodged patches (m).
 _MASK_RES = 0.05
@@ -157,25 +157,25 @@ class SceneSpec:
     def random(cls, seed: int, size: float = 40.0, margin: float = 6.0, **fixed) -> SceneSpec:
         """A scene with every free parameter drawn from realistic ranges.
 
-        Densities span sparse to dense UAV blocks (300-2500 points/m²), slopes up
-        to 8 %, basins from none to 2 m deep; ``fixed`` overrides any field.
-        The ranges are part of :data:`GENERATOR_VERSION`.
+        Densities span sparse to dense UAV blocks (200-3000 points/m²), slopes up
+        to 12 %, point noise 1-5 cm, basins from none to 2 m deep; ``fixed``
+        overrides any field. The ranges are part of :data:`GENERATOR_VERSION`.
         """
         rng = np.random.default_rng([seed, 99])
         drawn = dict(
-            density=float(np.exp(rng.uniform(np.log(300), np.log(2500)))),
+            density=float(np.exp(rng.uniform(np.log(200), np.log(3000)))),
             base_elevation=float(rng.uniform(150, 450)),
-            max_slope=float(rng.uniform(0.0, 0.08)),
-            relief=float(rng.uniform(0.0, 1.5)),
-            microrelief=float(rng.uniform(0.01, 0.08)),
+            max_slope=float(rng.uniform(0.0, 0.12)),
+            relief=float(rng.uniform(0.0, 2.0)),
+            microrelief=float(rng.uniform(0.01, 0.10)),
             basin_depth=float(rng.choice([0.0, rng.uniform(0.1, 2.0)], p=[0.3, 0.7])),
             basin_radius=float(rng.uniform(40, 200)),
-            noise=float(rng.uniform(0.015, 0.035)),
-            vegetation=float(rng.uniform(0.3, 0.95)),
-            hole_fraction=float(rng.uniform(0.0, 0.05)),
-            trees_per_ha=float(rng.uniform(0, 8)),
+            noise=float(rng.uniform(0.01, 0.05)),
+            vegetation=float(rng.uniform(0.2, 0.95)),
+            hole_fraction=float(rng.uniform(0.0, 0.08)),
+            trees_per_ha=float(rng.uniform(0, 12)),
             hedges=bool(rng.random() < 0.5),
-            epoch_offset=float(rng.uniform(0.0, 0.02)),
+            epoch_offset=float(rng.uniform(0.0, 0.03)),
         )
         return cls(seed=seed, size=size, margin=margin, **{**drawn, **fixed})
 

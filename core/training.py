@@ -488,7 +488,8 @@ def train(train_images: list[TrainingImage], validation_images: list[TrainingIma
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, tconfig.drop_period,
                                                 gamma=tconfig.drop_factor)
     rng = np.random.default_rng(tconfig.seed)
-    state = {"epoch": 0, "iteration": 0, "best": math.inf, "bad_checks": 0, "elapsed": 0.0}
+    state = {"epoch": 0, "iteration": 0, "best": math.inf, "bad_checks": 0, "elapsed": 0.0,
+             "initialised_from": initialised_from}
     log_path = out_dir / "log.csv"
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if resume:
@@ -499,6 +500,9 @@ def train(train_images: list[TrainingImage], validation_images: list[TrainingIma
         rng.bit_generator.state = saved["rng"]
         torch.set_rng_state(saved["torch_rng"])
         state = saved["state"]
+        # Provenance outlives the interruption: what the run started from, and where it resumed.
+        initialised_from = state.get("initialised_from")
+        state["resumed_at"] = [*state.get("resumed_at", []), state["iteration"]]
         log.info("resumed at epoch %d, iteration %d", state["epoch"], state["iteration"])
     elif log_path.exists():
         log_path.unlink()
@@ -511,6 +515,7 @@ def train(train_images: list[TrainingImage], validation_images: list[TrainingIma
                      "train_images": len(sampler.images), "validation_crops": int(len(vx)),
                      "precision": "bf16" if dtype is not None else "fp32",
                      **({"initialised_from": initialised_from} if initialised_from else {}),
+                     **({"resumed_at": state["resumed_at"]} if state.get("resumed_at") else {}),
                      **(metadata or {})}
 
     def save_last() -> None:

@@ -15,7 +15,7 @@ from core.config import PipelineConfig
 from core.errors import CRSError, ParameterError, SubsidenceError
 from core.grid import GridSpec
 from core.network import load_checkpoint
-from core.synthetic import SceneSpec, epoch_points, write_las
+from core.synthetic import GENERATOR_VERSION, SceneSpec, epoch_points, write_las
 from core.targets import (CheckPoints, TargetConfig, TargetSet, cell_centres, check_set,
                           exclude_disagreements, raster_on_grid, read_check_points, read_ground,
                           read_manifest, set_images, strip_shifts, tin_reference)
@@ -470,6 +470,7 @@ def test_train_on_real_data_alone_and_mixed_with_synthetic_scenes(tmp_path, caps
     mixed = load_checkpoint(tmp_path / "mixed" / "best.pt").training
     assert mixed["train_images"] == 1 + 2               # a scene gives one image per epoch
     assert "synthetic" in mixed["data"] and "real" in mixed["data"]
+    assert mixed["generator_version"] == GENERATOR_VERSION and "generator_version" not in training
 
 
 def test_train_without_any_training_image_is_a_one_line_error(tmp_path, capsys):

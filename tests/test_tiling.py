@@ -36,14 +36,14 @@ def _checked(scene):
     return pipeline.check_inputs(scene["epoch1"], scene["epoch2"], scene["region"], CONFIG)
 
 
-def assert_same_nodes(a, b):
+def assert_same_nodes(a, b, atol=1e-6):
     """Equal statuses and cell counts; elevations equal to the inpainting solver's tolerance."""
     np.testing.assert_array_equal(a.status, b.status)
     np.testing.assert_array_equal(a.cells1, b.cells1)
     np.testing.assert_array_equal(a.used1, b.used1)
     np.testing.assert_array_equal(a.used2, b.used2)
-    np.testing.assert_allclose(a.dz, b.dz, rtol=0, atol=1e-6, equal_nan=True)
-    np.testing.assert_allclose(a.z1, b.z1, rtol=0, atol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(a.dz, b.dz, rtol=0, atol=atol, equal_nan=True)
+    np.testing.assert_allclose(a.z1, b.z1, rtol=0, atol=atol, equal_nan=True)
 
 
 def test_tiles_partition_the_nodes_and_windows_hold_their_patches(scene):
@@ -240,7 +240,9 @@ def test_dense_mode_tiled_equals_untiled(scene, tmp_path):
     assert a.grid == b.grid
     np.testing.assert_array_equal(np.isfinite(a.values), np.isfinite(b.values))
     assert np.isfinite(a.values).sum() > 200
-    np.testing.assert_allclose(a.values, b.values, rtol=0, atol=1e-6, equal_nan=True)
+    # The inpainting solver's 1e-10 relative tolerance, carried through the network
+    # and a block median, reaches about a micrometre.
+    np.testing.assert_allclose(a.values, b.values, rtol=0, atol=1e-5, equal_nan=True)
 
 
 @pytest.mark.parametrize("bad", ["0.3", "0.07", "50"])
@@ -373,7 +375,9 @@ def test_copc_epochs_are_read_per_tile_without_scratch_rasters(copc_pair, tmp_pa
     assert ok.sum() >= 6
     # Identical epochs: every determined node moved by exactly nothing.
     np.testing.assert_array_equal(whole.displacement.dz[ok], 0.0)
-    assert_same_nodes(whole.displacement, tiled.displacement)
+    # Three in four cells are inpainted here, and a tile sees each gap only to its window's
+    # edge: the solver's tolerance, carried through the network, reaches micrometres.
+    assert_same_nodes(whole.displacement, tiled.displacement, atol=1e-5)
 
 
 def test_copc_and_scratch_epochs_mix_and_a_known_shift_comes_back(copc_pair, tmp_path):

@@ -111,6 +111,13 @@ def test_init_starts_from_a_checkpoints_weights(tmp_path):
     for (name, wa), wb in zip(a.model.state_dict().items(), b.model.state_dict().values()):
         assert torch.allclose(wa, wb, rtol=0, atol=1e-12), name
     assert b.training["initialised_from"]["sha256"] == a.identity["sha256"]
+    # A resumed fine-tune still says what it started from, and where it resumed.
+    more = train(images, images[:1], tmp_path / "b",
+                 TrainingConfig(**{**base.__dict__, "seed": 9, "max_epochs": 3}), resume=True)
+    assert more.iterations > tuned.iterations
+    state = torch.load(tmp_path / "b" / "last.pt", weights_only=False)["state"]
+    assert state["initialised_from"]["sha256"] == a.identity["sha256"]
+    assert state["resumed_at"] == [tuned.iterations]
     with pytest.raises(ModelError, match="base width 4"):
         train(images, images[:1], tmp_path / "c", TrainingConfig(**{**base.__dict__,
                                                                    "base_width": 8}),
