@@ -7,7 +7,8 @@ For each area it writes a synthetic scene (square region, LAS), then runs the
 engine tiled and, up to ``--untiled-up-to`` hectares (an untiled 16 ha run
 needs about 14 GB), untiled, each in a fresh process so the peak
 resident memory (``run.json``'s ``memory.peak_rss_bytes``, the high-water mark
-of the process) belongs to that run alone. It prints one row per run and, per
+of the process's own address space, not counting this one's) belongs to that
+run alone. Scenes already in ``--keep`` are reused. It prints one row per run and, per
 mode, the time and memory ratios between consecutive areas next to the area
 ratio, plus the largest node difference between the tiled and untiled runs.
 """

@@ -395,7 +395,19 @@ def release_freed_memory() -> None:
 
 
 def peak_rss() -> int:
-    """High-water resident memory of this process since it started, bytes."""
+    """High-water resident memory of this process's own address space, bytes.
+
+    Linux's ``VmHWM``: ``getrusage``'s ``ru_maxrss`` also keeps the high-water
+    mark of the process that forked this one (a GUI, a benchmark that has
+    just written a survey), which says nothing about the run.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 

@@ -40,6 +40,44 @@ def test_result_arrives_in_the_gui_thread(qtbot):
     assert runner.shutdown()
 
 
+class _Cycle:
+    """A reference cycle that records the thread it is finalised in."""
+
+    finalised_in: list = []
+
+    def __init__(self) -> None:
+        self.me = self
+
+    def __del__(self) -> None:
+        _Cycle.finalised_in.append(threading.current_thread())
+
+
+def test_cyclic_garbage_of_a_job_is_collected_in_the_gui_thread(qtbot):
+    """A worker thread that collected cycles holding widgets would destroy them outside
+    the GUI thread: while a job runs, only the GUI thread collects."""
+    import gc
+
+    runner = JobRunner("t")
+    _Cycle.finalised_in.clear()
+
+    def job(progress, cancelled):
+        for _ in range(50):
+            _Cycle()
+        # Enough new containers to trigger automatic collection many times over.
+        junk = [[] for _ in range(200_000)]
+        return len(junk)
+
+    assert gc.isenabled()
+    with qtbot.waitSignal(runner.finished, timeout=10_000):
+        runner.start(job)
+        assert not gc.isenabled()
+    qtbot.waitUntil(lambda: not runner.busy and gc.isenabled(), timeout=5000)
+    gc.collect()
+    assert len(_Cycle.finalised_in) == 50
+    assert all(t is threading.main_thread() for t in _Cycle.finalised_in)
+    assert runner.shutdown()
+
+
 def test_cancel_gives_cancelled_and_no_result(qtbot):
     runner = JobRunner("t")
     results = []

@@ -410,3 +410,18 @@ def test_a_copc_window_is_the_full_read_gridded_and_honours_cancel(copc_pair):
     # A window beside the data is an empty tile, not an error.
     beside = GridSpec.covering(xmin - 9.0, ymin - 9.0, xmin - 5.0, ymin - 5.0, 0.05)
     assert np.isnan(source.window(beside)).all()
+
+
+def test_peak_memory_is_the_run_s_own_not_its_parent_s():
+    """A child started by a process holding much memory reports its own peak."""
+    import subprocess
+    import sys
+
+    from core.tiling import peak_rss
+
+    code = "from core.tiling import peak_rss; print(peak_rss())"
+    ballast = np.ones(400 * 2**20 // 8)  # 400 MiB resident in this process
+    child = int(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                               text=True).stdout)
+    assert peak_rss() >= ballast.nbytes
+    assert child < ballast.nbytes / 2

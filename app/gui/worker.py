@@ -23,6 +23,7 @@ worker processes), so the window's thread wins the CPU on a busy machine.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import sys
@@ -32,7 +33,7 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
-from PySide6.QtCore import QObject, QThread, Qt, Signal, Slot
+from PySide6.QtCore import QObject, QThread, QTimer, Qt, Signal, Slot
 
 from core.errors import CancelledError, SubsidenceError
 
@@ -104,6 +105,58 @@ class Worker(QObject):
                 self.finished.emit(gen, result)
         finally:
             self.done.emit()
+
+
+#: How often the GUI thread collects cyclic garbage while jobs run (ms).
+GC_INTERVAL_MS = 500
+
+
+class _GuiThreadCollector:
+    """Cyclic garbage is collected in the GUI thread only, while any job runs.
+
+    Python collects cycles in whichever thread happens to allocate. A worker
+    thread that collects a cycle holding widgets destroys them outside the
+    GUI thread, which deadlocks or crashes Qt (a comparison worker was found
+    waiting on a Qt mutex the GUI thread held). So while jobs run, automatic
+    collection is off and a timer in the GUI thread collects instead, with
+    the thresholds automatic collection would have used.
+    """
+
+    def __init__(self) -> None:
+        self._holders = 0
+        self._restore = True
+        self._timer: QTimer | None = None
+
+    def hold(self) -> None:
+        """A job starts (call in the GUI thread)."""
+        if self._holders == 0:
+            self._restore = gc.isenabled()
+            gc.disable()
+            if self._timer is None:
+                self._timer = QTimer()
+                self._timer.setInterval(GC_INTERVAL_MS)
+                self._timer.timeout.connect(self.collect)
+            self._timer.start()
+        self._holders += 1
+
+    def release(self) -> None:
+        """A job's thread has finished."""
+        self._holders -= 1
+        if self._holders == 0:
+            self._timer.stop()
+            self.collect()
+            if self._restore:
+                gc.enable()
+
+    @staticmethod
+    def collect() -> None:
+        """Collect the generations whose counts passed their thresholds."""
+        (t0, t1, t2), (c0, c1, c2) = gc.get_threshold(), gc.get_count()
+        if c0 > t0:
+            gc.collect(2 if c1 > t1 and c2 > t2 else 1 if c1 > t1 else 0)
+
+
+_COLLECTOR = _GuiThreadCollector()
 
 
 class JobRunner(QObject):
@@ -185,6 +238,7 @@ class JobRunner(QObject):
         worker.cancelled.connect(self._on_cancelled)
         self._threads.append((thread, worker))
         self._set_busy(True)
+        _COLLECTOR.hold()
         thread.start()
         return self._generation
 
@@ -199,6 +253,7 @@ class JobRunner(QObject):
             self._cancel.set()
         self._generation += 1   # whatever still arrives is stale
         ok = all(thread.wait(timeout_ms) for thread, _ in self._threads)
+        self._reap()
         self._set_busy(False)
         return ok
 
@@ -255,6 +310,7 @@ class JobRunner(QObject):
         for thread, worker in self._threads:
             if thread.isFinished():
                 thread.wait()
+                _COLLECTOR.release()
             else:
                 alive.append((thread, worker))
         self._threads = alive
