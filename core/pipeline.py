@@ -32,7 +32,8 @@ from core.nodes import NodeGrid, NodeSquares, Region, make_nodes, read_region
 from core.progress import CancelCheck, Progress, ProgressCallback
 from core.tiling import (BYTES_PER_CELL, DEFAULT_TILE_SIZE, DENSE_BYTES_PER_CELL,
                          UNTILED_BUDGET, CloudSource, FileStore, MemorySource, Tile, Tiling,
-                         check_scratch_space, merge, peak_rss, plan_tiles, run_tiles, tile_tasks)
+                         check_scratch_space, merge, peak_rss, plan_tiles, proc_bytes,
+                         run_tiles, tile_tasks)
 
 log = logging.getLogger(__name__)
 
@@ -126,14 +127,9 @@ _MEMORY_SHARE = 0.8
 
 def _available_memory() -> int:
     """Bytes of memory available to new allocations (``MemAvailable`` on Linux)."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    have = proc_bytes("/proc/meminfo", "MemAvailable")
+    return have if have is not None else \
+        os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
 
 
 def _check_memory(grid: GridSpec, config: PipelineConfig, copies: int = 1,

@@ -240,16 +240,12 @@ class CloudSource:
 
         ``progress`` is stepped (and its cancel check made) once per chunk.
         """
-        zmin = np.full(window.nrows * window.ncols, np.inf)
         try:
-            for flat, z in gridding.cloud_cells(self.info, window, target_crs=self.target_crs,
-                                                chunk_points=self.chunk_points,
-                                                progress=progress):
-                np.minimum.at(zmin, flat, z)
+            return gridding.grid_cloud(self.info, window, target_crs=self.target_crs,
+                                       chunk_points=self.chunk_points, progress=progress).z.values
         except EmptyDataError:
-            pass  # No point in this window: an empty tile, not an empty survey.
-        zmin[np.isinf(zmin)] = np.nan
-        return zmin.reshape(window.shape)
+            # No point in this window: an empty tile, not an empty survey.
+            return np.full(window.shape, np.nan)
 
 
 class FileStore:
@@ -401,14 +397,20 @@ def peak_rss() -> int:
     mark of the process that forked this one (a GUI, a benchmark that has
     just written a survey), which says nothing about the run.
     """
+    hwm = proc_bytes("/proc/self/status", "VmHWM")
+    return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def proc_bytes(path: str, key: str) -> int | None:
+    """The ``key: N kB`` field of a Linux ``/proc`` file in bytes; ``None`` if unreadable."""
     try:
-        with open("/proc/self/status", encoding="ascii") as f:
+        with open(path, encoding="ascii") as f:
             for line in f:
-                if line.startswith("VmHWM:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return None
 
 
 def determinable(cells1: np.ndarray, cells2: np.ndarray, fits: np.ndarray,

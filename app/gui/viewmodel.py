@@ -1391,27 +1391,27 @@ class ViewModel(QObject):
         if not result_path.exists():
             self.notice.emit(f"The saved result {result_path.name} is missing; run again")
             return
+        from core.session import load_result
 
-        def job(progress, cancelled):
-            from core.session import load_result
-
-            progress(0.0, f"Loading {result_path.name}")
-            return load_result(result_path), inputs
-
-        self._load_job.start(job)
+        self._load_in_background(self._load_job, load_result, result_path, inputs)
 
     def _open_saved_comparison(self, comparison_path: Path, inputs: dict | None) -> None:
         if not comparison_path.exists():
             self.notice.emit(f"The saved comparison {comparison_path.name} is missing")
             return
+        from core.session import load_comparison
 
+        self._load_in_background(self._compare_load_job, load_comparison, comparison_path,
+                                 inputs)
+
+    @staticmethod
+    def _load_in_background(runner, load, path: Path, inputs: dict | None) -> None:
+        """``load(path)`` in ``runner``'s worker thread; it finishes with ``(loaded, inputs)``."""
         def job(progress, cancelled):
-            from core.session import load_comparison
+            progress(0.0, f"Loading {path.name}")
+            return load(path), inputs
 
-            progress(0.0, f"Loading {comparison_path.name}")
-            return load_comparison(comparison_path), inputs
-
-        self._compare_load_job.start(job)
+        runner.start(job)
 
     def _on_comparison_loaded(self, loaded) -> None:
         saved, inputs = loaded
