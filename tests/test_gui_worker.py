@@ -78,6 +78,19 @@ def test_cyclic_garbage_of_a_job_is_collected_in_the_gui_thread(qtbot):
     assert runner.shutdown()
 
 
+def test_a_finished_worker_goes_back_to_the_gui_thread(qtbot):
+    """Deleted in its own thread, a worker took Qt's locks and then waited for the GIL."""
+    from PySide6.QtCore import QCoreApplication
+
+    runner = JobRunner("t")
+    with qtbot.waitSignal(runner.finished, timeout=5000):
+        runner.start(lambda progress, cancelled: 1)
+        thread, worker = runner._threads[-1]
+    assert thread.wait(5000)
+    assert worker.thread() is QCoreApplication.instance().thread()
+    assert runner.shutdown()
+
+
 def test_cancel_gives_cancelled_and_no_result(qtbot):
     runner = JobRunner("t")
     results = []

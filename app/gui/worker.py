@@ -3,7 +3,8 @@
 A :class:`JobRunner` lives in the GUI thread and runs at most one job at a
 time. :meth:`JobRunner.start` cancels the job before it, moves a fresh
 :class:`Worker` into a fresh :class:`~PySide6.QtCore.QThread` (``started →
-run``, ``done → quit``, ``finished → deleteLater``) and re-emits what the
+run``, ``done → quit``; the worker goes back to the GUI thread, which drops
+it once the thread has ended) and re-emits what the
 worker reports as :attr:`JobRunner.progress`, :attr:`~JobRunner.finished`,
 :attr:`~JobRunner.failed`, :attr:`~JobRunner.crashed` and
 :attr:`~JobRunner.cancelled`.
@@ -33,7 +34,7 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
-from PySide6.QtCore import QObject, QThread, QTimer, Qt, Signal, Slot
+from PySide6.QtCore import QCoreApplication, QObject, QThread, QTimer, Qt, Signal, Slot
 
 from core.errors import CancelledError, SubsidenceError
 
@@ -104,6 +105,12 @@ class Worker(QObject):
             else:
                 self.finished.emit(gen, result)
         finally:
+            # Back to the GUI thread, which drops the worker once the thread has ended: a
+            # worker deleted in its own thread calls into Python holding Qt's connection
+            # locks, and deadlocks against a GUI thread connecting signals under the GIL.
+            app = QCoreApplication.instance()
+            if app is not None:
+                self.moveToThread(app.thread())
             self.done.emit()
 
 
@@ -229,7 +236,6 @@ class JobRunner(QObject):
         thread.started.connect(worker.run)
         # quit() is thread-safe; calling it in the worker's thread ends the loop at once.
         worker.done.connect(thread.quit, Qt.ConnectionType.DirectConnection)
-        thread.finished.connect(worker.deleteLater)
         thread.finished.connect(self._reap)
         worker.progress.connect(self._on_progress)
         worker.finished.connect(self._on_finished)
