@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from core.config import METHODS, PRECISIONS
+from core.config import EPISTEMIC, METHODS, PRECISIONS
 from core.errors import SubsidenceError
 
 log = logging.getLogger("subsidence.cli")
@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--precision", choices=PRECISIONS, default="fp32",
                      help="network arithmetic; bf16 is faster on AMX CPUs and recent GPUs, "
                           "fp16 on GPUs")
+    run.add_argument("--epistemic", choices=EPISTEMIC, default="tta",
+                     help="tta (default): also run each patch in the 8 grid rotations and "
+                          "reflections and add the spread of their corrections to u; none: one "
+                          "pass, u as the network predicts it (8x faster inference)")
     run.add_argument("--crs", help="CRS of epochs whose files carry none, e.g. EPSG:2180")
     run.add_argument("--region-crs", help="CRS of the region polygon if its file has none")
     run.add_argument("--postfilter", choices=("iqr", "iqr-detrend"),
@@ -124,9 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
     run.set_defaults(func=cmd_run)
 
-    from app import compare_cmd, demo_cmd, evaluate_cmd, synth_cmd, train_cmd
+    from app import calibrate_cmd, compare_cmd, demo_cmd, evaluate_cmd, synth_cmd, train_cmd
     from app.gui import command as gui_cmd
 
+    calibrate_cmd.add_parser(sub)
     compare_cmd.add_parser(sub)
     demo_cmd.add_parser(sub)
     evaluate_cmd.add_parser(sub)
@@ -153,7 +158,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = PipelineConfig(method=args.method, ulim=args.ulim, node_spacing=args.spacing,
                             node_origin=tuple(args.origin), device=args.device,
-                            batch_size=args.batch_size, precision=args.precision)
+                            batch_size=args.batch_size, precision=args.precision,
+                            epistemic=args.epistemic)
     tiling = Tiling(tile_size=args.tile_size, halo=args.halo, workers=args.workers,
                     scheduler=args.scheduler, scratch=args.scratch)
     names = OUTPUT_NAMES + ((DENSE_TIFF_NAME,) if args.dense is not None else ())

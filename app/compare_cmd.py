@@ -17,6 +17,7 @@ from pathlib import Path
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``compare`` on the CLI's subparsers."""
     from core.comparison import METHOD_NAMES
+    from core.config import EPISTEMIC
 
     p = subparsers.add_parser("compare", help="rank methods and parameter sweeps by TOPSIS",
                               description=__doc__.splitlines()[0])
@@ -37,6 +38,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--crs", help="CRS of epochs whose files carry none")
     p.add_argument("--region-crs", help="CRS of the region polygon if its file has none")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
+    p.add_argument("--epistemic", choices=EPISTEMIC, default="tta",
+                   help="U-Net uncertainty: tta (8 grid rotations, default) or none (one pass)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("-q", "--quiet", action="store_true", help="print only errors")
     p.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
@@ -56,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
                                              "comparison.json", "comparison.html"))
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     variants = comparison.default_variants(methods, postfilter=args.postfilter is not None)
-    config = PipelineConfig(node_spacing=args.spacing, device=args.device)
+    config = PipelineConfig(node_spacing=args.spacing, device=args.device,
+                            epistemic=args.epistemic)
     comp = comparison.compare(args.epoch1, args.epoch2, args.region, args.reference, variants,
                               config, model=args.model, crs=args.crs,
                               region_crs=args.region_crs, workers=args.workers,

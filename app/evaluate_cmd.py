@@ -65,18 +65,29 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise ParameterError(
             f"--label was given {len(args.label)} time(s) for {len(args.results)} result "
             "folder(s); give it once per RESULT_DIR, or not at all")
-    check_outputs(args.out, args.overwrite, evaluation.output_names(len(args.results)))
-    evaluations = []
-    for k, folder in enumerate(args.results):
+    pairs = []
+    for folder in args.results:
         result = evaluation.read_result(folder)
+        pairs.append((result, evaluation.load_reference(args.reference, result.nodes,
+                                                        result.crs)))
+    by_cover = any(ref.land_cover is not None for _, ref in pairs)
+    check_outputs(args.out, args.overwrite,
+                  evaluation.output_names(len(args.results), by_cover))
+    evaluations = []
+    for k, (result, reference) in enumerate(pairs):
         label = args.label[k] if args.label else evaluation.default_label(result.method,
                                                                           result.ulim)
-        reference = evaluation.load_reference(args.reference, result.nodes, result.crs)
         evaluations.append(evaluation.evaluate(result, reference, label=label))
     written, ranked = evaluation.write_evaluation(args.out, evaluations, args.overwrite)
     if not args.quiet:
         for variant in ranked:
             print(_line(variant))
+        for ev in evaluations:
+            worst = evaluation.worst_land_cover(evaluation.metrics_by_land_cover(ev))
+            if worst is not None:
+                print(f"{ev.label}: worst land cover {worst.land_cover}, median error "
+                      f"{100 * worst.median_error_m:+.1f} cm over {worst.metrics.n_determined} "
+                      "determined nodes")
         print(f"wrote {', '.join(str(p) for p in written)}", file=sys.stderr)
     return 0
 

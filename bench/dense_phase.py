@@ -35,7 +35,7 @@ def main() -> None:
     parser.add_argument("--size", type=float, default=60.0)
     parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
     args = parser.parse_args()
-    config = PipelineConfig(device="cpu", precision=args.precision)
+    config = PipelineConfig(device="cpu", precision=args.precision, epistemic="none")
     spec = SceneSpec.random(args.seed, size=args.size, margin=12.0, density=800.0)
     scene = Scene(spec)
     crs = CRS.from_user_input(spec.crs)
@@ -50,8 +50,8 @@ def main() -> None:
         uni = grid_lowest([scene.points(epoch)], grid)
         clean = remove_outliers(uni.z, config)
         net_input = hdgauss(clean.uni.values, config)
-        corr, logvar = predict_squares(net_input, squares, squares.fits, loaded.model, config,
-                                       device)
+        corr, logvar, _ = predict_squares(net_input, squares, squares.fits, loaded.model,
+                                          config, device)
         patch_cells.append(EpochCells.build(squares.take(clean.uni.values, np.nan), corr,
                                             logvar, config.max_correction))
         d_corr, d_logvar = predict_dense(Raster(net_input, grid), loaded.model, config, device)

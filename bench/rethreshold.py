@@ -2,11 +2,14 @@
 
 Usage: python bench/rethreshold.py [--nodes 10000] [--repeat 50]
 
-Prints the one-off cost of preparing the cache and the cost of one
-re-threshold, which must stay well under 50 ms for 20 slider updates/s.
+Prints the one-off cost of preparing the cache (sorting and the prefix
+medians) and the cost of one re-threshold (goal: 5 ms for 10 000 nodes), and,
+in the same run, the masked path it replaced (a pass over every cell per
+call) and a masked ``np.nanmedian``, with the ratios.
 """
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -43,6 +46,16 @@ def main() -> None:
         result = rethreshold(result, float(ulim))
     per = (time.perf_counter() - t) / args.repeat
 
+    # The masked path over every cell, which the prefix medians replaced.
+    masked = unet_displacement(nodes, np.full(n, cells), np.full(n, cells),
+                               tuple(dataclasses.replace(p, prefix_median=None) for p in pred),
+                               config)
+    t = time.perf_counter()
+    for ulim in ulims:
+        masked = rethreshold(masked, float(ulim))
+    per_masked = (time.perf_counter() - t) / args.repeat
+    assert np.array_equal(masked.dz, result.dz, equal_nan=True)
+
     # The obvious alternative, for scale: a masked nanmedian over the raw cells.
     t = time.perf_counter()
     for (uni, corr, logvar) in raw:
@@ -54,6 +67,8 @@ def main() -> None:
     print(f"nodes: {n}, cells per node: {cells}")
     print(f"cache build (once per run): {t_build * 1e3:.1f} ms")
     print(f"rethreshold: {per * 1e3:.2f} ms per call ({1 / per:.0f} updates/s)")
+    print(f"masked path over every cell: {per_masked * 1e3:.2f} ms per call "
+          f"(ratio {per_masked / per:.1f}x, same results)")
     print(f"masked np.nanmedian, same work: {naive * 1e3:.2f} ms (ratio {naive / per:.1f}x)")
 
 

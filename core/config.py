@@ -17,6 +17,9 @@ from core.errors import ParameterError
 METHODS = ("unet", "none", "smrf", "csf", "atin")
 #: Arithmetic choices of network inference.
 PRECISIONS = ("fp32", "bf16", "fp16")
+#: Estimates of the network's epistemic uncertainty: none, or the spread of its
+#: corrections over the 8 exact grid rotations and reflections of each patch.
+EPISTEMIC = ("none", "tta")
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,12 @@ class PipelineConfig:
         Arithmetic of network inference: ``"fp32"``, ``"bf16"`` (autocast;
         2-4x faster on CPUs with AMX and on recent GPUs) or ``"fp16"``
         (autocast, for GPUs).
+    epistemic : str
+        ``"tta"``: every patch also goes through the network in the 8 grid
+        rotations and reflections; the correction is their mean, and the
+        variance of the 8 corrections adds to the predicted one, so that
+        ``u² = mean σ² + var(correction)``. ``"none"``: one pass, ``u = σ``
+        (the paper's Equation 8).
     """
 
     cell_size: float = 0.05
@@ -87,6 +96,7 @@ class PipelineConfig:
     chunk_points: int = 1_000_000
     device: str = "auto"
     precision: str = "fp32"
+    epistemic: str = "tta"
 
     def __post_init__(self) -> None:
         positive = ("cell_size", "sparse_cell", "opening_radius", "slope_thresh",
@@ -113,6 +123,9 @@ class PipelineConfig:
         if self.precision not in PRECISIONS:
             raise ParameterError(
                 f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.epistemic not in EPISTEMIC:
+            raise ParameterError(
+                f"epistemic must be one of {', '.join(EPISTEMIC)}, got {self.epistemic!r}")
         if self.method not in METHODS:
             raise ParameterError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         ratio = self.sparse_cell / self.cell_size

@@ -7,14 +7,16 @@ Either way a node is not determined when ``max_empty_fraction`` or more of its
 square's ``uni`` cells are empty in either epoch. ``dz = z2 − z1``.
 
 :func:`rethreshold` recomputes every node for a new ``ulim`` from the cached
-per-cell predictions. Each epoch's cells are sorted once by corrected value;
-for a threshold, the positions of the passing cells in those sorted rows
-give the medians directly, so a slider move costs a few vectorised passes
-over ``(nodes, 400)`` arrays and no network pass.
+per-cell predictions, without a network pass. The cells that pass a ``ulim``
+are always the first ``k`` of a node's cells sorted by ``u``, so
+:meth:`EpochCells.build` works out once, for every ``k``, where the median of
+those ``k`` cells lies among the node's cells sorted by corrected value. A
+threshold then costs one binary search per node for ``k`` and one lookup.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,7 +47,13 @@ class EpochCells:
     correction : ndarray of float32
         Predicted correction (``uni`` minus ground), metres.
     log_variance : ndarray of float32
-        Predicted ``ln σ²`` of the correction.
+        Predicted ``ln σ²`` of the correction: the aleatoric part, what the
+        network expects its error to be.
+    epistemic : ndarray of float32
+        Variance of the correction across the test-time passes (m²): the
+        network's own disagreement with itself, zero for a single pass.
+    u_scale : float
+        Calibration factor of the checkpoint: ``u = u_scale · sqrt(σ² + epistemic)``.
     value_sorted : ndarray of float64
         ``uni − correction`` sorted ascending per row; cells that can never
         pass (non-finite, ``|correction| > max_correction``) are ``+inf``.
@@ -54,41 +62,139 @@ class EpochCells:
         never pass).
     u_sorted : ndarray of float32
         ``u`` sorted ascending per row, ``+inf`` for cells that can never pass.
+    prefix_median : ndarray of float64, optional
+        ``(n, cells + 1)``: the median corrected value of the first ``k``
+        cells in ``u`` order (``NaN`` for ``k = 0``), the cells that pass any
+        ``ulim`` between the ``k``-th and the next ``u``. Left out (``None``)
+        for very large squares, which then take the masked path
+        (:func:`_masked_sorted_median`), with the same result.
     """
 
     uni: np.ndarray
     correction: np.ndarray
     log_variance: np.ndarray
+    epistemic: np.ndarray
+    u_scale: float
     value_sorted: np.ndarray
     u_of_value: np.ndarray
     u_sorted: np.ndarray
+    prefix_median: np.ndarray | None = None
 
     @classmethod
     def build(cls, uni: np.ndarray, correction: np.ndarray, log_variance: np.ndarray,
-              max_correction: float) -> EpochCells:
-        """Assemble from ``(n, cells)`` arrays and sort once for re-thresholding."""
+              max_correction: float, epistemic: np.ndarray | None = None,
+              u_scale: float = 1.0) -> EpochCells:
+        """Assemble from ``(n, cells)`` arrays and sort once for re-thresholding.
+
+        ``epistemic`` (default zero) and ``u_scale`` (default 1) give the
+        combined uncertainty :func:`combined_uncertainty`.
+        """
         uni = np.asarray(uni, dtype=np.float64)
         correction = np.asarray(correction, dtype=np.float32)
         log_variance = np.asarray(log_variance, dtype=np.float32)
-        if not uni.shape == correction.shape == log_variance.shape:
+        epistemic = (np.zeros(correction.shape, dtype=np.float32) if epistemic is None
+                     else np.asarray(epistemic, dtype=np.float32))
+        if not uni.shape == correction.shape == log_variance.shape == epistemic.shape:
             raise ParameterError(
                 f"cell arrays differ in shape: uni {uni.shape}, correction {correction.shape}, "
-                f"log_variance {log_variance.shape}")
-        u = uncertainty(log_variance)
+                f"log_variance {log_variance.shape}, epistemic {epistemic.shape}")
+        if not (np.isfinite(u_scale) and u_scale > 0):
+            raise ParameterError(f"u_scale must be a positive number, got {u_scale!r}")
+        u = combined_uncertainty(log_variance, epistemic, u_scale)
         value = uni - correction
         usable = np.isfinite(value) & np.isfinite(u) & (np.abs(correction) <= max_correction)
         value = np.where(usable, value, np.inf)
         u = np.where(usable, u, np.float32(np.inf))
         order = np.argsort(value, axis=1, kind="stable")
-        return cls(uni, correction, log_variance,
-                   np.take_along_axis(value, order, axis=1),
-                   np.take_along_axis(u, order, axis=1),
-                   np.sort(u, axis=1))
+        u_sorted = np.sort(u, axis=1)
+        value_sorted = np.take_along_axis(value, order, axis=1)
+        prefix = None
+        if u.shape[1] <= PREFIX_MAX_CELLS:
+            lo, hi = _prefix_medians(order, u)
+            prefix = 0.5 * (np.take_along_axis(value_sorted, lo, axis=1)
+                            + np.take_along_axis(value_sorted, hi, axis=1))
+            prefix[:, 0] = np.nan
+        return cls(uni, correction, log_variance, epistemic, float(u_scale), value_sorted,
+                   np.take_along_axis(u, order, axis=1), u_sorted, prefix)
 
 
 def uncertainty(log_variance: np.ndarray) -> np.ndarray:
     """Equation 8: ``u = sqrt(exp(y2))``, the correction's standard uncertainty."""
     return np.sqrt(np.exp(np.asarray(log_variance, dtype=np.float32)))
+
+
+def combined_uncertainty(log_variance: np.ndarray, epistemic: np.ndarray,
+                         u_scale: float = 1.0) -> np.ndarray:
+    """``u = u_scale · sqrt(exp(y2) + epistemic)``: aleatoric and epistemic variance added.
+
+    With no epistemic part and a scale of 1 this is Equation 8 exactly.
+    """
+    var = np.exp(np.asarray(log_variance, dtype=np.float32)) + np.asarray(epistemic,
+                                                                           dtype=np.float32)
+    u = np.sqrt(var)
+    return u if u_scale == 1.0 else (u * np.float32(u_scale)).astype(np.float32)
+
+
+#: Squares of up to this many cells get the prefix-median tables (a node's 400;
+#: dense mode's 10 m blocks would need 40 000 steps to build them).
+PREFIX_MAX_CELLS = 1024
+
+
+def _prefix_medians(value_order: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper median positions (in value order) of every prefix of the cells in u order.
+
+    ``value_order`` is each row's argsort by corrected value, ``u`` the cells'
+    uncertainties. Going backwards from the full set, the cells are removed
+    in reverse ``u`` order (ties in a stable order) from a doubly linked list
+    of positions in value order; removing one cell moves the lower median by
+    at most one link, so each of the ``cells`` steps is a few vectorised
+    operations on one entry per row.
+    """
+    n, m = u.shape
+    rows = np.arange(n)
+    rank = np.empty_like(value_order)
+    np.put_along_axis(rank, value_order, np.arange(m)[None, :], axis=1)
+    # Value position of the k-th cell in u order, shifted by one for the list's head sentinel.
+    leaving = np.take_along_axis(rank, np.argsort(u, axis=1, kind="stable"), axis=1) + 1
+    prev = np.tile(np.arange(-1, m + 1, dtype=np.int16), (n, 1))   # 0 and m + 1: sentinels
+    after = np.tile(np.arange(1, m + 3, dtype=np.int16), (n, 1))
+    lo = np.zeros((n, m + 1), dtype=np.int16)
+    hi = np.zeros((n, m + 1), dtype=np.int16)
+    leaving = leaving.astype(np.int16)
+    p = np.full(n, (m - 1) // 2 + 1, dtype=np.int16)   # the full set's lower median
+    for k in range(m, 0, -1):
+        lo[:, k] = p - 1
+        hi[:, k] = p - 1 if k % 2 else after[rows, p] - 1
+        x = leaving[:, k - 1]
+        # Lower median of k − 1 members: rank (k − 2) // 2 + 1.
+        if k % 2:
+            p = np.where(x >= p, prev[rows, p], p)
+        else:
+            p = np.where(x <= p, after[rows, p], p)
+        before, behind = prev[rows, x], after[rows, x]
+        after[rows, before] = behind
+        prev[rows, behind] = before
+    return lo, hi
+
+
+def _count_below(u_sorted: np.ndarray, ulim: float) -> np.ndarray:
+    """Cells with ``u < ulim`` in each ascending row, in float32 as ``u_sorted < ulim`` counts.
+
+    A branch-free binary search of all rows at once, on flat indices (the
+    fastest gathers numpy has): ``log2(cells)`` steps of one read per row.
+    """
+    n, m = u_sorted.shape
+    flat = u_sorted.ravel()
+    start = np.arange(n, dtype=np.int64) * m - 1
+    limit = np.float32(ulim)
+    count = np.zeros(n, dtype=np.int64)
+    step = 1 << (m.bit_length() - 1)
+    while step:
+        # Take ``step`` more cells where the last of them is still below the limit.
+        reach = np.minimum(count + step, m)
+        count = np.where(flat[start + reach] < limit, reach, count)
+        step >>= 1
+    return count
 
 
 def _masked_sorted_median(sorted_values: np.ndarray, passing: np.ndarray
@@ -119,12 +225,17 @@ def median_of_passing(cells: EpochCells, ulim: float) -> tuple[np.ndarray, np.nd
     of how sure the network was there, not a propagated standard error (the
     cells' errors are spatially correlated).
     """
-    z, used = _masked_sorted_median(cells.value_sorted, cells.u_of_value < ulim)
-    rows = np.arange(cells.u_sorted.shape[0])
-    lo = np.maximum((used - 1) // 2, 0)
-    hi = np.maximum(used // 2, 0)
-    u = 0.5 * (cells.u_sorted[rows, lo].astype(np.float64)
-               + cells.u_sorted[rows, hi].astype(np.float64))
+    n, m = cells.u_sorted.shape
+    rows = np.arange(n, dtype=np.int64)
+    if cells.prefix_median is None:
+        z, used = _masked_sorted_median(cells.value_sorted, cells.u_of_value < ulim)
+    else:
+        used = _count_below(cells.u_sorted, ulim)
+        z = cells.prefix_median.ravel()[rows * (m + 1) + used]
+    flat_u = cells.u_sorted.ravel()
+    lo = rows * m + np.maximum((used - 1) // 2, 0)
+    hi = rows * m + np.maximum(used // 2, 0)
+    u = 0.5 * (flat_u[lo].astype(np.float64) + flat_u[hi].astype(np.float64))
     return z, np.where(used > 0, u, np.nan), used
 
 

@@ -73,6 +73,9 @@ METRICS_JSON = "metrics.json"
 TABLE_MD = "table.md"
 TABLE_CSV = "table.csv"
 DENSITY_PNG = "errors_density.png"
+BY_COVER_CSV = "by_land_cover.csv"
+#: The reference CSV column that names each node's land cover.
+LAND_COVER_COLUMN = "land_cover"
 TABLE_HEADER = ("Method and Parameters", "RMSE [cm]", "Determined [%]", "Outliers [%]",
                 "TIndex")
 
@@ -316,18 +319,23 @@ class Reference:
         ``"position"`` (CSV) or ``"bilinear"`` (raster).
     unmatched : int
         CSV rows that matched no node (0 for other sources).
+    land_cover : ndarray of str, optional
+        Land-cover class of each node from the CSV's ``land_cover`` column
+        (``""`` where a node has none); ``None`` when the reference has no such column.
     """
 
     dz: np.ndarray
     source: str
     matching: str
     unmatched: int = 0
+    land_cover: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         """Plain-JSON description (without the values)."""
         return {"source": self.source, "matching": self.matching,
                 "nodes_with_reference": int(np.isfinite(self.dz).sum()),
-                "unmatched_rows": self.unmatched}
+                "unmatched_rows": self.unmatched,
+                "land_cover": self.land_cover is not None}
 
 
 def reference_zero(nodes: NodeGrid) -> Reference:
@@ -339,7 +347,8 @@ def reference_from_csv(path: str | Path, nodes: NodeGrid,
                        tolerance: float = POSITION_TOLERANCE_M) -> Reference:
     """Reference values from a CSV with ``dz_m`` and ``node_id``, or ``dz_m``, ``x``, ``y``.
 
-    With a ``node_id`` column rows match nodes by id (ids are lattice-based,
+    An optional ``land_cover`` column names each node's land cover, for
+    metrics per class (:func:`metrics_by_land_cover`). With a ``node_id`` column rows match nodes by id (ids are lattice-based,
     ``"{ix}_{iy}"``); otherwise a row matches the node whose lattice position is
     within ``tolerance`` of its ``x`` and ``y``. Rows matching no node are
     counted; nodes matching no row, or a row with an empty ``dz_m``, have no
@@ -401,13 +410,19 @@ def reference_from_csv(path: str | Path, nodes: NodeGrid,
             f"{nodes.ids[node]}; expected one reference value per node")
     dz = np.full(len(nodes), np.nan)
     dz[target[hit]] = values[hit]
+    land_cover = None
+    if LAND_COVER_COLUMN in columns:
+        land_cover = np.full(len(nodes), "", dtype=object)
+        named = np.array([v.strip() for v in _column(header, rows, LAND_COVER_COLUMN)],
+                         dtype=object)
+        land_cover[target[hit]] = named[hit]
     unmatched = int((~hit).sum())
     if unmatched:
         log.info("%s: %d of %d rows match no node (e.g. %s)", path, unmatched, len(rows),
                  labels[int(np.flatnonzero(~hit)[0])])
     if not hit.any():
         log.warning("%s: no row matches a node of the result (by %s)", path, matching)
-    return Reference(dz, str(path), matching, unmatched)
+    return Reference(dz, str(path), matching, unmatched, land_cover)
 
 
 def _check_raster_crs(raster_wkt: str | None, crs: CRS | None, path: Path) -> None:
@@ -669,6 +684,8 @@ class Evaluation:
         :meth:`Reference.to_dict` of the reference used.
     source : str
         Where the result came from (its folder, or ``""``).
+    land_cover : ndarray of str, optional
+        The reference's land cover per node, if it has one.
     """
 
     label: str
@@ -681,6 +698,7 @@ class Evaluation:
     config: EvaluationConfig
     reference_info: dict = field(default_factory=dict)
     source: str = ""
+    land_cover: np.ndarray | None = None
 
 
 def evaluate(result, reference: Reference, config: EvaluationConfig = EvaluationConfig(),
@@ -729,7 +747,58 @@ def evaluate(result, reference: Reference, config: EvaluationConfig = Evaluation
     classes[~has_ref] = CLASS_NO_REFERENCE
     return Evaluation(label, result.nodes, np.where(determined, dz, np.nan), ref, error,
                       classes, metrics, config, reference.to_dict(),
-                      str(getattr(result, "source", "")))
+                      str(getattr(result, "source", "")), reference.land_cover)
+
+
+@dataclass(frozen=True)
+class CoverMetrics:
+    """The metrics of the nodes of one land-cover class.
+
+    Attributes
+    ----------
+    land_cover : str
+    metrics : Metrics
+    median_error_m : float
+        Median error of the class's determined nodes, outliers included
+        (``NaN`` when none is determined): the bias a crop leaves.
+    """
+
+    land_cover: str
+    metrics: Metrics
+    median_error_m: float
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form."""
+        return {"land_cover": self.land_cover, **self.metrics.to_dict(),
+                "median_error_m": self.median_error_m}
+
+
+def metrics_by_land_cover(ev: Evaluation) -> list[CoverMetrics]:
+    """Metrics per land-cover class of an evaluation, classes in name order.
+
+    Empty when the reference named no land cover. Nodes with an empty class
+    name are left out.
+    """
+    if ev.land_cover is None:
+        return []
+    has_ref = np.isfinite(ev.reference)
+    out = []
+    for cover in sorted({c for c in ev.land_cover.tolist() if c}):
+        of = ev.land_cover == cover
+        if not (of & has_ref).any():
+            continue
+        e = ev.error[of]
+        determined = np.isfinite(e)
+        out.append(CoverMetrics(cover, compute_metrics(e, has_ref[of], ev.config),
+                                float(np.median(e[determined])) if determined.any()
+                                else float("nan")))
+    return out
+
+
+def worst_land_cover(rows: Sequence[CoverMetrics]) -> CoverMetrics | None:
+    """The class whose median error is farthest from zero (``None`` if none has one)."""
+    finite = [r for r in rows if math.isfinite(r.median_error_m)]
+    return max(finite, key=lambda r: abs(r.median_error_m)) if finite else None
 
 
 # --------------------------------------------------------------------------- TOPSIS
@@ -892,9 +961,29 @@ def class_map_name(k: int, n: int) -> str:
     return "classes.png" if n == 1 else f"classes_{k + 1}.png"
 
 
-def output_names(n_results: int) -> tuple[str, ...]:
-    """Files :func:`write_evaluation` writes for ``n_results`` results."""
+def write_by_cover_csv(path: Path, evaluations: Sequence[Evaluation]) -> None:
+    """One row per variant and land-cover class, with the paper's metrics and the median error."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(("variant", "land_cover", "nodes", "determined", "rmse_cm",
+                     "determined_pct", "outliers_pct", "median_error_cm"))
+    for ev in evaluations:
+        for row in metrics_by_land_cover(ev):
+            m = row.metrics
+            writer.writerow((ev.label, row.land_cover, m.n_reference, m.n_determined,
+                             _number(m.rmse_cm, 1), _number(m.determined_pct, 1),
+                             _number(m.outliers_pct, 1), _number(100 * row.median_error_m, 1)))
+    Path(path).write_text(buf.getvalue(), encoding="utf-8")
+
+
+def output_names(n_results: int, land_cover: bool = False) -> tuple[str, ...]:
+    """Files :func:`write_evaluation` writes for ``n_results`` results.
+
+    ``land_cover``: the reference names land covers, so per-class metrics are written.
+    """
     names = [EVALUATION_CSV, METRICS_JSON, DENSITY_PNG]
+    if land_cover:
+        names.append(BY_COVER_CSV)
     names += [class_map_name(k, n_results) for k in range(n_results)]
     if n_results > 1:
         names += [TABLE_MD, TABLE_CSV]
@@ -908,7 +997,8 @@ def write_evaluation(out_dir: str | Path, evaluations: Sequence[Evaluation],
     Writes ``evaluation.csv``, ``metrics.json``, a class map per result
     (``classes.png``, or ``classes_1.png`` … in the given order) and
     ``errors_density.png``; with several results also ``table.md`` and
-    ``table.csv``, ranked by TOPSIS.
+    ``table.csv``, ranked by TOPSIS; where the reference names land covers,
+    ``by_land_cover.csv``.
 
     Parameters
     ----------
@@ -959,7 +1049,9 @@ def write_evaluation(out_dir: str | Path, evaluations: Sequence[Evaluation],
                       "metrics": ev.metrics.to_dict(), "tindex": tindex[ev.label],
                       "rank": next(i for i, v in enumerate(ranked, 1) if v.label == ev.label)
                       if n > 1 else None,
-                      "class_map": class_map_name(k, n)}
+                      "class_map": class_map_name(k, n),
+                      **({"by_land_cover": [r.to_dict() for r in metrics_by_land_cover(ev)]}
+                         if ev.land_cover is not None else {})}
                      for k, ev in enumerate(evaluations)],
         "class_map": {"colours": dict(zip(figures.class_labels(evaluations[0].config.class_edges),
                                           figures.class_colours(evaluations[0].config.n_classes))),
@@ -976,6 +1068,8 @@ def write_evaluation(out_dir: str | Path, evaluations: Sequence[Evaluation],
         writers[class_map_name(k, n)] = lambda p, ev=ev: figures.class_map(
             p, ev.nodes.x, ev.nodes.y, ev.classes, ev.config.class_edges, ev.label,
             CLASS_UNDETERMINED)
+    if any(ev.land_cover is not None for ev in evaluations):
+        writers[BY_COVER_CSV] = lambda p: write_by_cover_csv(p, evaluations)
     if n > 1:
         writers[TABLE_MD] = lambda p: write_table_markdown(p, ranked)
         writers[TABLE_CSV] = lambda p: write_table_csv(p, ranked)

@@ -36,7 +36,7 @@ OUTPUT_NAMES = (CSV_NAME, TIFF_NAME, RECORD_NAME)
 TIFF_NODATA = -9999.0
 
 CSV_COLUMNS = ("node_id", "x", "y", "z1_m", "z2_m", "dz_m", "u1_m", "u2_m",
-               "cells1", "cells2", "used1", "used2", "status")
+               "cells1", "cells2", "used1", "used2", "status", "uncertainty")
 
 
 def check_outputs(out_dir: Path, overwrite: bool, names=OUTPUT_NAMES) -> None:
@@ -57,14 +57,26 @@ def _fmt(values: np.ndarray, decimals: int) -> list[str]:
     return ["" if not math.isfinite(v) else f"{v:.{decimals}f}" for v in values.tolist()]
 
 
+def uncertainty_kind(result: Displacement) -> str:
+    """What ``u1_m``/``u2_m`` are: ``aleatoric+tta``, ``aleatoric``, or ``""`` for methods without."""
+    if result.predictions is None:
+        return ""
+    return "aleatoric+tta" if result.config.epistemic == "tta" else "aleatoric"
+
+
 def write_csv(path: Path, result: Displacement) -> None:
-    """Write one row per node (metres, ``.`` decimals, empty fields when undetermined)."""
+    """Write one row per node (metres, ``.`` decimals, empty fields when undetermined).
+
+    The last column says which uncertainty ``u1_m``/``u2_m`` carry (see
+    :func:`uncertainty_kind`).
+    """
     nodes = result.nodes
     columns = [nodes.ids.tolist(), _fmt(nodes.x, 3), _fmt(nodes.y, 3),
                _fmt(result.z1, 4), _fmt(result.z2, 4), _fmt(result.dz, 4),
                _fmt(result.u1, 4), _fmt(result.u2, 4),
                result.cells1.tolist(), result.cells2.tolist(),
-               result.used1.tolist(), result.used2.tolist(), result.status.tolist()]
+               result.used1.tolist(), result.used2.tolist(), result.status.tolist(),
+               [uncertainty_kind(result)] * len(nodes)]
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(CSV_COLUMNS)

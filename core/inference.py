@@ -5,6 +5,13 @@ centred on it goes through the U-Net, which returns the correction and
 ``ln σ²`` of the ``output_cells`` × ``output_cells`` cells of the node's square.
 Patches are cut and run in bounded batches, so memory does not grow with the
 number of nodes.
+
+With ``config.epistemic == "tta"`` each patch also runs in the 8 exact grid
+rotations and reflections (the network was trained on all of them). Where
+the network knows the ground the 8 answers agree; where it is guessing they
+scatter, and their variance is the epistemic part of the uncertainty. The
+mixture of the 8 Gaussians gives the returned values: the mean correction
+and ``ln`` of the mean ``σ²``; the variance of the corrections comes apart.
 """
 
 from __future__ import annotations
@@ -35,9 +42,49 @@ def padded_batch(size: int, batch_size: int) -> int:
     return min(1 << max(size - 1, 0).bit_length(), max(batch_size, size))
 
 
+def frames(epistemic: str) -> tuple[int, ...]:
+    """The dihedral frames (0: as is) each patch goes through for ``epistemic``."""
+    return tuple(range(8)) if epistemic == "tta" else (0,)
+
+
+def _dihedral(t, k: int, inverse: bool = False):
+    """Frame ``k`` of the 8 grid rotations/reflections of a tensor's last two axes."""
+    import torch
+
+    if inverse:
+        t = torch.rot90(t, -(k % 4), dims=(-2, -1))
+        return torch.flip(t, dims=(-1,)) if k >= 4 else t
+    t = torch.flip(t, dims=(-1,)) if k >= 4 else t
+    return torch.rot90(t, k % 4, dims=(-2, -1))
+
+
+def mixture(corrections: np.ndarray, log_variances: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean correction, ``ln`` of the mean ``σ²`` and the corrections' variance over axis 0.
+
+    Computed in float64 and shifted by the largest ``ln σ²``, so that equal
+    passes give back their own values exactly.
+    """
+    c = corrections.astype(np.float64)
+    lv = log_variances.astype(np.float64)
+    top = lv.max(axis=0)
+    mean_lv = top + np.log(np.mean(np.exp(lv - top), axis=0))
+    return (c.mean(axis=0).astype(np.float32), mean_lv.astype(np.float32),
+            c.var(axis=0).astype(np.float32))
+
+
+def run_frames(model, x, ks: tuple[int, ...]) -> np.ndarray:
+    """The network's output for ``x`` in each frame of ``ks``, mapped back: ``(len(ks), n, 2, h, w)``."""
+    out = []
+    for k in ks:
+        y = model(_dihedral(x, k) if k else x).float()
+        out.append((_dihedral(y, k, inverse=True) if k else y).cpu().numpy())
+    return np.stack(out)
+
+
 def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray, model,
                     config: PipelineConfig, device=None, progress: Progress | None = None
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Corrections and log-variances of the cells of selected node squares.
 
     Parameters
@@ -60,6 +107,9 @@ def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray
     Returns
     -------
     correction, log_variance : ndarray of float32, shape (n_nodes, output_cells²)
+    epistemic : ndarray of float32 or None
+        Variance of the corrections over the test-time frames (m²), or
+        ``None`` for ``config.epistemic == "none"``.
     """
     import torch
 
@@ -71,6 +121,8 @@ def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray
     cells = config.output_cells ** 2
     correction = np.full((n, cells), np.nan, dtype=np.float32)
     log_variance = np.full((n, cells), np.nan, dtype=np.float32)
+    ks = frames(config.epistemic)
+    epistemic = np.full((n, cells), np.nan, dtype=np.float32) if len(ks) > 1 else None
     todo = np.flatnonzero(which)
     if not squares.fits[todo].all():
         raise ParameterError(
@@ -88,9 +140,15 @@ def predict_squares(hdgauss: np.ndarray, squares: NodeSquares, which: np.ndarray
                                dtype=np.float32)
             patches[:batch.size, 0] = hdgauss[rows, cols]
             x = torch.from_numpy(patches).to(device, memory_format=torch.channels_last)
-            y = model(x).float().cpu().numpy()[:batch.size]
-            correction[batch] = y[:, 0].reshape(batch.size, cells)
-            log_variance[batch] = y[:, 1].reshape(batch.size, cells)
+            y = run_frames(model, x, ks)[:, :batch.size]
+            if epistemic is None:
+                correction[batch] = y[0, :, 0].reshape(batch.size, cells)
+                log_variance[batch] = y[0, :, 1].reshape(batch.size, cells)
+            else:
+                c, lv, ep = mixture(y[:, :, 0], y[:, :, 1])
+                correction[batch] = c.reshape(batch.size, cells)
+                log_variance[batch] = lv.reshape(batch.size, cells)
+                epistemic[batch] = ep.reshape(batch.size, cells)
             progress.step((start + batch.size) / todo.size,
                           f"U-Net: {start + batch.size} of {todo.size} patches")
-    return correction, log_variance
+    return correction, log_variance, epistemic

@@ -24,6 +24,7 @@ from pyproj import CRS
 import core
 from core import gridding, reading
 from core.config import PipelineConfig
+from core.calibration import scale_of
 from core.displacement import Displacement, EpochCells, baseline_displacement, unet_displacement
 from core.errors import EmptyDataError, ModelError, ParameterError
 from core.grid import GridSpec
@@ -189,6 +190,17 @@ def _check_coverage(extent1, extent2, region: Region) -> tuple[float, float, flo
 
 def _box(b) -> str:
     return f"x {b[0]:.2f}..{b[2]:.2f}, y {b[1]:.2f}..{b[3]:.2f}"
+
+
+def uncertainty_record(config: PipelineConfig, training: dict) -> dict:
+    """What ``u`` means in a run: its parts, the test-time passes and the calibration factor."""
+    from core.inference import frames
+
+    passes = len(frames(config.epistemic))
+    return {"epistemic": config.epistemic, "passes": passes,
+            "u_scale": scale_of(training, config.epistemic),
+            "formula": "u = u_scale * sqrt(mean exp(y2) + var(correction))" if passes > 1
+            else "u = u_scale * sqrt(exp(y2))"}
 
 
 def load_model(path: Path | None, config: PipelineConfig):
@@ -454,7 +466,9 @@ def unet_tiles(prep: Prepared, config: PipelineConfig, loaded, device, progress:
               "worker_peak_rss_bytes": max((r.peak_rss for r in results), default=0)}
     with timer("displacement"):
         (cells1, cells2), arrays = merge(results, len(prep.nodes), config)
-        cells = tuple(EpochCells.build(*a, config.max_correction) for a in arrays)
+        u_scale = scale_of(loaded.training, config.epistemic) if loaded else 1.0
+        cells = tuple(EpochCells.build(*a[:3], config.max_correction, a[3], u_scale)
+                      for a in arrays)
         result = unet_displacement(prep.nodes, cells1, cells2, cells, config)
         dense_result = merge_dense(results, prep.grid, prep.region.geometry) if dense else None
     return UNetOutput(result, dense_result, record)
@@ -573,7 +587,8 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
                             "architecture": loaded.architecture,
                             "input_convention": loaded.input_convention,
                             "training": loaded.training, "device": str(device),
-                            "precision": config.precision}
+                            "precision": config.precision,
+                            "uncertainty": uncertainty_record(config, loaded.training)}
         elif method == "none":
             with timer("displacement"):
                 result = baseline_displacement(prep.nodes, *prep.cells, *prep.points, config)

@@ -64,6 +64,16 @@ _NOT_FORMAT_ERRORS = (KeyboardInterrupt, SystemExit, GeneratorExit, MemoryError,
 # Public header layout (ASPRS LAS 1.0-1.4): minimum header size per minor version.
 _HEADER_SIZE = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375}
 _SIGNATURE = b"LASF"
+
+
+def _shown(data: bytes) -> str:
+    """Bytes as a surveyor reads them: quoted text when printable, else hexadecimal."""
+    if not data:
+        return "nothing (the file is empty)"
+    text = data.decode("ascii", errors="replace")
+    if text.isprintable() and "\ufffd" not in text:
+        return f'"{text}"'
+    return f"the bytes {data.hex(' ').upper()}"
 _VLR_HEADER_BYTES = 54
 _EVLR_HEADER_BYTES = 60
 #: Record size of point formats 0-10.
@@ -959,7 +969,8 @@ def _read_raw_header(path: Path) -> _RawHeader:
     if size == 0:
         raise bad("the file is empty, expected a LAS/LAZ file")
     if head[:4] != _SIGNATURE:
-        raise bad(f"not a LAS/LAZ file: it starts with {head[:4]!r}, expected {_SIGNATURE!r}")
+        raise bad(f"not a LAS/LAZ file: it starts with {_shown(head[:4])}, where a LAS file "
+                  f"starts with {_shown(_SIGNATURE)}")
     if len(head) < _HEADER_SIZE[0]:
         raise bad(f"the file is {size} bytes, too short for a LAS header "
                   f"({_HEADER_SIZE[0]} bytes at least)")

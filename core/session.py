@@ -51,6 +51,9 @@ COMPARISON_VERSION = 1
 
 _NODE_ARRAYS = ("z1", "z2", "dz", "u1", "u2", "cells1", "cells2", "used1", "used2", "status")
 _CELL_ARRAYS = ("uni", "correction", "log_variance")
+#: Stored beside the cell arrays since test-time passes and calibration came
+#: in; files without them read as a single uncalibrated pass.
+_CELL_EXTRAS = ("epistemic", "u_scale")
 
 
 def _plain(value):
@@ -87,8 +90,8 @@ def write_result(path: Path, result: RunResult) -> None:
               **{name: getattr(d, name) for name in _NODE_ARRAYS}}
     if d.predictions is not None:
         for i, cells in enumerate(d.predictions, start=1):
-            for name in _CELL_ARRAYS:
-                arrays[f"epoch{i}_{name}"] = getattr(cells, name)
+            for name in _CELL_ARRAYS + _CELL_EXTRAS:
+                arrays[f"epoch{i}_{name}"] = np.asarray(getattr(cells, name))
     meta = json.dumps(_metadata(result), default=_plain)
     # A file object, not a name: np.savez would append ".npz" to a temporary name.
     with open(path, "wb") as f:
@@ -157,6 +160,8 @@ def load_result(path: str | Path) -> RunResult:
 def _config(values: dict) -> PipelineConfig:
     values = dict(values)
     values["node_origin"] = tuple(values["node_origin"])
+    # Results saved before test-time passes existed ran one pass.
+    values.setdefault("epistemic", "none")
     return PipelineConfig(**values)
 
 
@@ -181,9 +186,14 @@ def _displacement(nodes: NodeGrid, method: str, ulim, arrays: dict[str, np.ndarr
 
 def _predictions(arrays: dict[str, np.ndarray], prefix: str, config: PipelineConfig):
     """The two epochs' :class:`EpochCells` stored as ``prefix + epoch{i}_{name}``."""
+    def extra(i: int, name: str):
+        key = f"{prefix}epoch{i}_{name}"
+        return arrays[key] if key in arrays else None
+
     return tuple(
         EpochCells.build(*(arrays[f"{prefix}epoch{i}_{name}"] for name in _CELL_ARRAYS),
-                         config.max_correction)
+                         config.max_correction, extra(i, "epistemic"),
+                         float(extra(i, "u_scale")) if extra(i, "u_scale") is not None else 1.0)
         for i in (1, 2))
 
 
@@ -277,8 +287,8 @@ def write_saved_comparison(path: Path, saved: SavedComparison) -> None:
                 shared = len(prediction_sets)
                 prediction_sets.append(d.predictions)
                 for i, cells in enumerate(d.predictions, start=1):
-                    for name in _CELL_ARRAYS:
-                        arrays[f"p{shared}_epoch{i}_{name}"] = getattr(cells, name)
+                    for name in _CELL_ARRAYS + _CELL_EXTRAS:
+                        arrays[f"p{shared}_epoch{i}_{name}"] = np.asarray(getattr(cells, name))
         variants.append({"label": label, "method": d.method, "ulim": d.ulim,
                          "config": d.config.to_dict(), "predictions": shared})
     ev = comp.evaluations[labels[0]]

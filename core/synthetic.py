@@ -44,21 +44,23 @@ COVERS = {
     "cereal": dict(height=(0.60, 1.20), ground=0.05, tramlines=True, holes=2.0),
     "rapeseed": dict(height=(1.00, 1.60), ground=0.04, tramlines=True, holes=2.5),
     "maize": dict(height=(2.00, 3.00), ground=0.06, tramlines=False, holes=4.0),
+    # Farm roads are laid along strip edges (never drawn as a strip's cover).
+    "road": dict(height=(0.0, 0.0), ground=1.0, tramlines=False, holes=0.5),
 }
 COVER_NAMES = tuple(COVERS)
 
 #: Covers of the low-vegetation survey (late autumn to early spring), as weights
 #: in COVER_NAMES order: the paper pairs such a survey with a vegetated one.
-_EARLY = (5, 2, 3, 2, 1, 0)
+_EARLY = (5, 2, 3, 2, 1, 0, 0)
 #: Cover of a strip in the vegetated survey given its early cover (weights in
 #: COVER_NAMES order): crops grow or are harvested, bare soil is sown.
 _LATER = {
-    "bare": (3, 0, 0, 2, 1, 2),
-    "stubble": (3, 2, 1, 1, 0, 1),
-    "grass": (1, 1, 6, 0, 0, 0),
-    "cereal": (1, 2, 0, 5, 0, 0),
-    "rapeseed": (1, 2, 0, 0, 4, 0),
-    "maize": (2, 1, 0, 0, 0, 1),
+    "bare": (3, 0, 0, 2, 1, 2, 0),
+    "stubble": (3, 2, 1, 1, 0, 1, 0),
+    "grass": (1, 1, 6, 0, 0, 0, 0),
+    "cereal": (1, 2, 0, 5, 0, 0, 0),
+    "rapeseed": (1, 2, 0, 0, 4, 0, 0),
+    "maize": (2, 1, 0, 0, 0, 1, 0),
 }
 #: Share of a crop's full height reached in the early and in the vegetated survey.
 _GROWTH = ((0.10, 0.35), (0.50, 1.00))
@@ -66,7 +68,12 @@ _GROWTH = ((0.10, 0.35), (0.50, 1.00))
 _VEGETATED_FIRST = 0.3
 #: Changes whenever the same seed would draw a different scene, so caches of
 #: training images built from scenes are rebuilt.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
+#: Tallest canopy of each crop when ``tall_crops`` raises it (m): ripe maize,
+#: rapeseed in flower, cereal before harvest.
+_TALL = {"cereal": 1.4, "rapeseed": 2.0, "maize": 3.6}
+#: Maize row spacing (m).
+_MAIZE_ROWS = 0.75
 
 #: Cell of the rasters that hold holes and lodged patches (m).
 _MASK_RES = 0.05
@@ -119,6 +126,26 @@ class SceneSpec:
         Standard deviation of each epoch's vertical georeferencing offset (m).
     covers : tuple of str, optional
         Force the covers of epoch 1 and 2 for every strip (for tests).
+    canopy_closure : float
+        Share of cropped strips (and meadows) whose canopy is closed, so that
+        almost no ground is seen through it (0 to 1).
+    tall_crops : float
+        Share of cereal, rapeseed and maize strips grown up to their tallest
+        (1.4, 2.0 and 3.6 m) instead of the usual ranges (0 to 1).
+    both_grown : float
+        Probability that a strip's crop is already well grown in the
+        low-vegetation survey, so that it stands tall in both epochs (0 to 1).
+    matching : float
+        Strength of dense-image-matching artefacts (0 to 1): surfaces bridged
+        over the gaps in a canopy, blobs and blunders, holes in the shadows of
+        trees, heights smeared across field edges, wind-blown canopy.
+    crop_gaps : float
+        Sparse patches (failed germination, wet spots) per 100 m² of crop.
+    maize_rows : bool
+        Whether maize stands in 0.75 m rows, with the ground seen between young rows.
+    roads, ditches : int
+        Farm roads (3-6 m, cambered) and drainage ditches (0.4-1.5 m deep, real
+        ground) laid along strip edges.
     """
 
     seed: int = 0
@@ -141,12 +168,27 @@ class SceneSpec:
     hedges: bool = True
     epoch_offset: float = 0.01
     covers: tuple[str, str] | None = field(default=None)
+    canopy_closure: float = 0.0
+    tall_crops: float = 0.0
+    both_grown: float = 0.0
+    matching: float = 0.0
+    crop_gaps: float = 0.0
+    maize_rows: bool = False
+    roads: int = 0
+    ditches: int = 0
 
     def __post_init__(self) -> None:
         for name in ("size", "density", "basin_radius"):
             if not getattr(self, name) > 0:
                 raise ParameterError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("vegetation", "hole_fraction"):
+        for name in ("roads", "ditches"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ParameterError(f"{name} must be a whole number >= 0, got {value!r}")
+        if not self.crop_gaps >= 0:
+            raise ParameterError(f"crop_gaps must be >= 0, got {self.crop_gaps!r}")
+        for name in ("vegetation", "hole_fraction", "canopy_closure", "tall_crops",
+                     "both_grown", "matching"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ParameterError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         if self.covers is not None and not set(self.covers) <= set(COVERS):
@@ -157,13 +199,15 @@ class SceneSpec:
     def random(cls, seed: int, size: float = 40.0, margin: float = 6.0, **fixed) -> SceneSpec:
         """A scene with every free parameter drawn from realistic ranges.
 
-        Densities span sparse to dense UAV blocks (200-3000 points/m²), slopes up
-        to 12 %, point noise 1-5 cm, basins from none to 2 m deep; ``fixed``
-        overrides any field. The ranges are part of :data:`GENERATOR_VERSION`.
+        Densities span sparse to dense UAV blocks (100-3000 points/m²), slopes up
+        to 12 %, point noise 1-5 cm, basins from none to 2 m deep, canopies from
+        open to closed and up to 3.6 m tall, matching artefacts from none to
+        strong, roads and ditches; ``fixed`` overrides any field. The ranges are
+        part of :data:`GENERATOR_VERSION`.
         """
         rng = np.random.default_rng([seed, 99])
         drawn = dict(
-            density=float(np.exp(rng.uniform(np.log(200), np.log(3000)))),
+            density=float(np.exp(rng.uniform(np.log(100), np.log(3000)))),
             base_elevation=float(rng.uniform(150, 450)),
             max_slope=float(rng.uniform(0.0, 0.12)),
             relief=float(rng.uniform(0.0, 2.0)),
@@ -176,6 +220,14 @@ class SceneSpec:
             trees_per_ha=float(rng.uniform(0, 12)),
             hedges=bool(rng.random() < 0.5),
             epoch_offset=float(rng.uniform(0.0, 0.03)),
+            canopy_closure=float(rng.uniform(0.0, 0.8)),
+            tall_crops=float(rng.uniform(0.0, 0.7)),
+            both_grown=float(rng.uniform(0.0, 0.6)),
+            matching=float(rng.uniform(0.0, 1.0)),
+            crop_gaps=float(rng.uniform(0.0, 1.0)),
+            maize_rows=bool(rng.random() < 0.7),
+            roads=int(rng.choice(3, p=[0.5, 0.35, 0.15])),
+            ditches=int(rng.choice(3, p=[0.55, 0.3, 0.15])),
         )
         return cls(seed=seed, size=size, margin=margin, **{**drawn, **fixed})
 
@@ -240,8 +292,9 @@ class Scene:
         hi = np.array([COVERS[c]["height"][1] for c in COVER_NAMES])
         # Stubble is cut to its height; everything else grows with the season.
         grows = self.cover != COVER_NAMES.index("stubble")
-        self.height = (lo[self.cover] + rng.random((2, n)) * (hi - lo)[self.cover]) \
-            * np.where(grows, growth, 1.0)
+        self.full_height = lo[self.cover] + rng.random((2, n)) * (hi - lo)[self.cover]
+        self.growth = np.where(grows, growth, 1.0)
+        self.height = self.full_height * self.growth
         # Furrows per strip and epoch: spacing, direction relative to the strip, phase.
         self.furrow = np.stack([rng.uniform(0.25, 0.8, (2, n)), rng.uniform(-0.3, 0.3, (2, n)),
                                 rng.uniform(0, 2 * np.pi, (2, n)), rng.uniform(0.2, 1.0, (2, n))])
@@ -266,6 +319,72 @@ class Scene:
         else:
             self.basin_centre = spec.basin_centre
         self.offset = rng.normal(0, spec.epoch_offset, 2)
+        self._draw_version3(extent)
+
+    def _draw_version3(self, extent: float) -> None:
+        """Draw what generator version 3 added, from a stream of its own.
+
+        With its options at their defaults a spec gives the version-2 scene.
+        """
+        spec = self.spec
+        rng = np.random.default_rng([spec.seed, 7])
+        n = self.edges.size - 1
+        growth, full = self.growth.copy(), self.full_height.copy()
+        # Tall crops: the vegetated survey of a strip (its epoch of more growth)
+        # gets a cereal, rapeseed or maize near its tallest.
+        tall = rng.random(n) < spec.tall_crops
+        crops = [COVER_NAMES.index(c) for c in _TALL]
+        crop = rng.choice(crops, n)
+        reach = rng.uniform(0.75, 1.0, n)
+        later = np.argmax(growth, axis=0)
+        for i in np.flatnonzero(tall):
+            e = later[i]
+            if spec.covers is None:
+                self.cover[e, i] = crop[i]
+            name = COVER_NAMES[self.cover[e, i]]
+            if name in _TALL:      # forced covers stay, and only crops grow tall
+                full[e, i] = reach[i] * _TALL[name]
+                growth[e, i] = max(growth[e, i], 0.85)
+        # Crops already grown in the low-vegetation survey: the same crop, shorter.
+        grown = rng.uniform(0.4, 0.9, n)
+        both = rng.random(n) < spec.both_grown
+        for i in np.flatnonzero(both):
+            e = later[i]
+            if COVER_NAMES[self.cover[e, i]] in ("grass", *_TALL) and (
+                    spec.covers is None or self.cover[1 - e, i] == self.cover[e, i]):
+                self.cover[1 - e, i] = self.cover[e, i]
+                full[1 - e, i] = full[e, i]
+                growth[1 - e, i] = grown[i] * growth[e, i]
+        grows = (self.cover != COVER_NAMES.index("stubble")) & (self.cover != 0)
+        self.height = np.where(grows, full * growth, self.height)
+        # Closed canopies hide the ground almost entirely.
+        closed = rng.random((2, n)) < spec.canopy_closure
+        self.ground_factor = np.where(closed, rng.uniform(0.0, 0.15, (2, n)), 1.0)
+        # Sparse patches in crops, the same in both epochs.
+        x0, y0, x1, y1 = spec.bounds
+        n_gaps = rng.poisson(spec.crop_gaps * extent * extent / 100)
+        self.gaps = np.column_stack([rng.uniform(x0, x1, n_gaps), rng.uniform(y0, y1, n_gaps),
+                                     rng.uniform(0.3, 2.0, n_gaps)])
+        # Roads and ditches along strip edges that carry no hedge.
+        free = np.setdiff1d(self.edges[1:-1], self.hedge_edges)
+        picked = rng.permutation(free)
+        self.road_edges = picked[:spec.roads]
+        self.road_half = rng.uniform(1.5, 3.0, self.road_edges.size)
+        self.road_camber = rng.uniform(0.05, 0.20, self.road_edges.size)
+        self.ditch_edges = picked[spec.roads:spec.roads + spec.ditches]
+        self.ditch_half = rng.uniform(0.75, 2.0, self.ditch_edges.size)
+        self.ditch_depth = rng.uniform(0.4, 1.5, self.ditch_edges.size)
+        self.ditch_grass = rng.uniform(0.1, 0.6, (2, self.ditch_edges.size))
+        # Matching artefacts: the width over which heights smear across an edge,
+        # and holes in the shadows of trees (the sun in the south, ±40°).
+        self.smear = spec.matching * rng.uniform(0.3, 1.5)
+        sun = np.pi / 2 + rng.uniform(-0.7, 0.7)
+        length = self.trees[:, 3] * rng.uniform(0.4, 1.2, len(self.trees))
+        keep = rng.random(len(self.trees)) < spec.matching
+        shift = self.trees[:, 2] + 0.5 * length
+        self.shadows = np.column_stack([self.trees[:, 0] + shift * np.cos(sun),
+                                        self.trees[:, 1] + shift * np.sin(sun),
+                                        np.maximum(0.5 * length, 0.5)])[keep]
 
     @staticmethod
     def _draw_cover(rng: np.random.Generator, weights) -> int:
@@ -308,8 +427,19 @@ class Scene:
                                  + (y - self.spec.centre[1]) * np.cos(self.strip_angle))
         # Furrows are sharpest on tilled bare soil, softened under crops.
         tilled = np.where(self.cover[e][strip] == 0, 1.0, 0.4)
+        road, road_d = _band(across, self.road_edges, self.road_half)
+        ditch, ditch_d = _band(across, self.ditch_edges, self.ditch_half)
+        if self.road_edges.size or self.ditch_edges.size:
+            tilled = np.where((road >= 0) | (ditch >= 0), 0.0, tilled)
         z = self.terrain(x, y) + self.spec.microrelief * amp * tilled * np.sin(
             2 * np.pi * along / spacing + phase)
+        if self.road_edges.size:
+            # Roads are built up above the fields, with a crown.
+            rise = self.road_camber[road] * (1 - 0.5 * (road_d / self.road_half[road]) ** 2)
+            z = z + np.where(road >= 0, rise, 0.0)
+        if self.ditch_edges.size:
+            cut = self.ditch_depth[ditch] * (1 - (ditch_d / self.ditch_half[ditch]) ** 2)
+            z = z - np.where(ditch >= 0, cut, 0.0)
         if epoch == 2:
             z = z + self.subsidence(x, y)
         return z + self.offset[e]
@@ -321,24 +451,65 @@ class Scene:
         strip, across = self._strip(x, y)
         cover = self.cover[e][strip]
         props = [COVERS[c] for c in COVER_NAMES]
-        ground_share = np.array([p["ground"] for p in props])[cover]
+        ground_share = np.array([p["ground"] for p in props])[cover] * self.ground_factor[e][strip]
         tram = np.array([p["tramlines"] for p in props])[cover]
         # Tramlines: two 0.5 m wheel tracks 1.8 m apart, every 20 m.
         pos = np.mod(across - self.tram_phase[e][strip], 20.0)
         in_track = tram & ((np.abs(pos - 0.6) < 0.25) | (np.abs(pos - 2.4) < 0.25))
         ground_share = np.where(in_track, 0.85, ground_share)
-        height = self.height[e][strip] * (1 + 0.15 * np.sin(x / 2.3 + y / 3.1)
-                                          * np.cos(x / 1.3 - y / 1.9))
+        height = self.height[e][strip]
+        if self.smear > 0:
+            height = self._smeared(height, strip, across, e)
+        height = height * (1 + 0.15 * np.sin(x / 2.3 + y / 3.1) * np.cos(x / 1.3 - y / 1.9))
+        if self.spec.maize_rows:
+            # Young maize shows the ground between its rows; grown maize closes them.
+            maize = cover == COVER_NAMES.index("maize")
+            between = 0.5 * (1 - np.cos(2 * np.pi * across / _MAIZE_ROWS))
+            open_rows = np.clip(1 - height / 2.5, 0.1, 0.7) * between
+            height = np.where(maize, height * (1 - open_rows), height)
+            ground_share = np.where(maize, np.minimum(ground_share * (1 + 4 * open_rows), 1.0),
+                                    ground_share)
         lodge = self.lodged[e]
         flat = self._in_discs(x, y, lodge[:, 0], lodge[:, 1], lodge[:, 2])
         height = np.where(flat, 0.3 * height, height)
+        if len(self.gaps):
+            gap = self._in_discs(x, y, self.gaps[:, 0], self.gaps[:, 1], self.gaps[:, 2])
+            gap &= height > 0.1
+            height = np.where(gap, 0.15 * height, height)
+            ground_share = np.where(gap, np.maximum(ground_share, 0.6), ground_share)
+        if self.road_edges.size:
+            road = _band(across, self.road_edges, self.road_half)[0] >= 0
+            height, ground_share = np.where(road, 0.0, height), np.where(road, 1.0, ground_share)
+        if self.ditch_edges.size:
+            ditch = _band(across, self.ditch_edges, self.ditch_half)[0]
+            weeds = self.ditch_grass[e][ditch]
+            height = np.where(ditch >= 0, weeds, height)
+            ground_share = np.where(ditch >= 0, 0.1, ground_share)
         on_canopy = rng.random(x.size) >= ground_share
         # The camera sees mostly the top of the canopy, sometimes deeper into it.
         depth = rng.beta(1.2, 4.0, x.size)
         above = np.where(on_canopy, height * (1 - depth), 0.0)
+        m = self.spec.matching
+        if m > 0:
+            # Matching bridges the small gaps a camera sees the ground through.
+            extra = np.random.default_rng([self.spec.seed, 8, epoch])
+            bridged = ~on_canopy & (height > 0.1) & (extra.random(x.size) < 0.7 * m)
+            above = np.where(bridged, height * extra.uniform(0.3, 0.9, x.size), above)
         above = np.maximum(above, self._woody(x, y, epoch, rng))
-        sigma = self.spec.noise + 0.05 * above
+        # Wind moves the canopy between the images, which roughens it.
+        sigma = self.spec.noise + 0.05 * (1 + 0.8 * m) * above
         return above, sigma
+
+    def _smeared(self, height: np.ndarray, strip: np.ndarray, across: np.ndarray,
+                 e: int) -> np.ndarray:
+        """Strip heights blended with the neighbour's near an edge, as matching smears them."""
+        to_lower = across - self.edges[strip]
+        to_upper = self.edges[strip + 1] - across
+        d = np.minimum(to_lower, to_upper)
+        neighbour = np.clip(np.where(to_lower < to_upper, strip - 1, strip + 1), 0,
+                            self.edges.size - 2)
+        w = np.where(d < self.smear, 0.5 * (1 - d / self.smear), 0.0)
+        return (1 - w) * height + w * self.height[e][neighbour]
 
     def _woody(self, x: np.ndarray, y: np.ndarray, epoch: int,
                rng: np.random.Generator) -> np.ndarray:
@@ -373,7 +544,11 @@ class Scene:
         rate = np.array([COVERS[c]["holes"] for c in COVER_NAMES])[self.cover[epoch - 1][strip]]
         # Crops that fail matching more often keep more of the drawn holes.
         keep = rng.random(n) < rate / worst
-        return self._in_discs(x, y, hx[keep], hy[keep], hr[keep])
+        hx, hy, hr = hx[keep], hy[keep], hr[keep]
+        if len(self.shadows):
+            # Deep shadows give no texture to match.
+            hx, hy, hr = (np.concatenate([a, self.shadows[:, k]]) for k, a in enumerate((hx, hy, hr)))
+        return self._in_discs(x, y, hx, hy, hr)
 
     def _in_discs(self, x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray,
                   r: np.ndarray) -> np.ndarray:
@@ -382,21 +557,50 @@ class Scene:
         Discs are burnt into the raster one small window at a time, so the cost
         grows with the discs' area and the point count, not with their product.
         """
+        return self._disc_raster(x, y, cx, cy, r, None)
+
+    def _disc_raster(self, x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray,
+                     r: np.ndarray, amplitude: np.ndarray | None) -> np.ndarray:
+        """Discs burnt into a 5 cm raster, sampled at the points.
+
+        Without ``amplitude`` the raster is a mask; with it each disc adds a
+        paraboloid dome ``amplitude · (1 − d²/r²)``. Discs are burnt one small
+        window at a time, so the cost grows with the discs' area and the point
+        count, not with their product.
+        """
         res = _MASK_RES
         x0, y0, x1, y1 = self.spec.bounds
         ncols, nrows = int(np.ceil((x1 - x0) / res)), int(np.ceil((y1 - y0) / res))
-        mask = np.zeros((nrows, ncols), dtype=bool)
-        for px, py, pr in zip(cx, cy, r):   # one small window per disc
+        raster = np.zeros((nrows, ncols), dtype=bool if amplitude is None else np.float64)
+        amps = np.zeros(len(cx)) if amplitude is None else amplitude
+        for px, py, pr, pa in zip(cx, cy, r, amps):   # one small window per disc
             c0, c1 = max(int((px - pr - x0) / res), 0), min(int((px + pr - x0) / res) + 1, ncols)
             r0, r1 = max(int((py - pr - y0) / res), 0), min(int((py + pr - y0) / res) + 1, nrows)
             if c0 >= c1 or r0 >= r1:
                 continue
             gx = x0 + (np.arange(c0, c1) + 0.5) * res - px
             gy = y0 + (np.arange(r0, r1) + 0.5) * res - py
-            mask[r0:r1, c0:c1] |= gy[:, None] ** 2 + gx[None, :] ** 2 < pr * pr
+            d2 = (gy[:, None] ** 2 + gx[None, :] ** 2) / (pr * pr)
+            if amplitude is None:
+                raster[r0:r1, c0:c1] |= d2 < 1
+            else:
+                raster[r0:r1, c0:c1] += pa * np.maximum(1 - d2, 0.0)
         col = np.clip(((x - x0) / res).astype(np.int64), 0, ncols - 1)
         row = np.clip(((y - y0) / res).astype(np.int64), 0, nrows - 1)
-        return mask[row, col]
+        return raster[row, col]
+
+    def _blunders(self, x: np.ndarray, y: np.ndarray, epoch: int) -> np.ndarray:
+        """Height errors of failed matches: blobs above or sunk below the surface, and spikes."""
+        m = self.spec.matching
+        rng = np.random.default_rng([self.spec.seed, 9, epoch])
+        x0, y0, x1, y1 = self.spec.bounds
+        n = rng.poisson(m * (x1 - x0) * (y1 - y0) / 150)
+        up = rng.random(n) < 0.75
+        amplitude = np.where(up, rng.uniform(0.15, 1.2, n), -rng.uniform(0.1, 0.5, n))
+        dz = self._disc_raster(x, y, rng.uniform(x0, x1, n), rng.uniform(y0, y1, n),
+                               rng.uniform(0.15, 1.0, n), amplitude)
+        spike = rng.random(x.size) < 3e-4 * m
+        return dz + np.where(spike, rng.normal(0.0, 1.5, x.size), 0.0)
 
     def points(self, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points ``(x, y, z)`` of ``epoch``."""
@@ -410,11 +614,26 @@ class Scene:
         x, y = x[keep], y[keep]
         above, sigma = self.surface(x, y, epoch, rng)
         z = self.ground(x, y, epoch) + above + rng.normal(0.0, 1.0, x.size) * sigma
+        if s.matching > 0:
+            z = z + self._blunders(x, y, epoch)
         return x, y, z
 
     def node_truth(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """True displacement at nodes: the basin's, without microrelief or offsets."""
         return self.subsidence(x, y)
+
+
+def _band(across: np.ndarray, edges: np.ndarray, half: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Which band along a strip edge each point lies in (−1: none), and its distance from the edge."""
+    which = np.full(across.shape, -1, dtype=np.int64)
+    dist = np.zeros(across.shape)
+    for k, (edge, h) in enumerate(zip(edges, half)):
+        d = np.abs(across - edge)
+        inside = d < h
+        which = np.where(inside, k, which)
+        dist = np.where(inside, d, dist)
+    return which, dist
 
 
 def _check_epoch(epoch: int) -> None:

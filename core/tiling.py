@@ -321,9 +321,10 @@ class TileResult:
         Indices into the run's nodes.
     cells : (ndarray, ndarray)
         Non-empty raw ``uni`` cells of each node square, per epoch.
-    uni, correction, log_variance : (ndarray, ndarray)
-        Per epoch, ``(n, output_cells²)`` cleaned ``uni``, correction and
-        ``ln σ²`` of each node's square (``NaN`` rows for nodes not inferred).
+    uni, correction, log_variance, epistemic : (ndarray, ndarray)
+        Per epoch, ``(n, output_cells²)`` cleaned ``uni``, correction,
+        ``ln σ²`` and epistemic variance of each node's square (``NaN`` rows
+        for nodes not inferred; epistemic ``None`` without test-time passes).
     seconds : dict
         Wall-clock seconds per stage inside the tile.
     peak_rss : int
@@ -338,6 +339,7 @@ class TileResult:
     uni: tuple
     correction: tuple
     log_variance: tuple
+    epistemic: tuple = (None, None)
     seconds: dict = field(default_factory=dict)
     peak_rss: int = 0
     dense: object = None
@@ -442,13 +444,14 @@ def process_tile(tile: Tile, nodes: NodeGrid, rasters: tuple[np.ndarray, np.ndar
     which = determinable(*cells, squares.fits, config)
     n, side = len(nodes), config.output_cells ** 2
     empty = np.full((n, side), np.nan, dtype=np.float32)
-    uni, corr, logvar, dense_epochs = [], [], [], []
+    uni, corr, logvar, epi, dense_epochs = [], [], [], [], []
     work = which.any() or (dense is not None and all(np.isfinite(z).any() for z in rasters))
     for i, z in enumerate(rasters, start=1):
         if not work:
             uni.append(empty.astype(np.float64))
             corr.append(empty)
             logvar.append(empty)
+            epi.append(None if config.epistemic == "none" else empty)
             continue
         base = (i - 1) / 2
         t0 = time.perf_counter()
@@ -457,12 +460,13 @@ def process_tile(tile: Tile, nodes: NodeGrid, rasters: tuple[np.ndarray, np.ndar
         progress.sub(base + 0.15, base + 0.2).step(0.0, f"Gaussian smoothing, epoch {i}")
         net_input = hdgauss(clean.uni.values, config)
         t2 = time.perf_counter()
-        c, lv = predict_squares(net_input, squares, which, model, config, device,
+        c, lv, ep = predict_squares(net_input, squares, which, model, config, device,
                                 progress.sub(base + 0.2, base + 0.5 if dense is None else 0.35))
         t3 = time.perf_counter()
         uni.append(squares.take(clean.uni.values, np.nan))
         corr.append(c)
         logvar.append(lv)
+        epi.append(ep)
         for name, dt in (("outliers", t1 - t0), ("smoothing", t2 - t1), ("inference", t3 - t2)):
             seconds[f"{name}_epoch{i}"] = dt
         if dense is not None:
@@ -476,7 +480,7 @@ def process_tile(tile: Tile, nodes: NodeGrid, rasters: tuple[np.ndarray, np.ndar
     piece = _dense_piece(tile, dense_epochs, dense, config) if dense_epochs else None
     release_freed_memory()
     return TileResult(tile.index, tile.nodes, cells, tuple(uni), tuple(corr), tuple(logvar),
-                      seconds, peak_rss(), piece)
+                      tuple(epi), seconds, peak_rss(), piece)
 
 
 def _dense_piece(tile: Tile, epochs: list, resolution: float, config: PipelineConfig):
@@ -688,11 +692,14 @@ def _run_dask(tasks, tiling: Tiling, progress: Progress, model_path) -> list[Til
 
 
 def merge(results: list[TileResult], n_nodes: int, config: PipelineConfig):
-    """Node-ordered ``cells`` and per-epoch ``(uni, correction, log_variance)`` arrays."""
+    """Node-ordered ``cells`` and per-epoch ``(uni, correction, log_variance, epistemic)`` arrays.
+
+    ``epistemic`` is ``None`` when the run made no test-time passes.
+    """
     side = config.output_cells ** 2
     cells = [np.zeros(n_nodes, dtype=np.int64) for _ in range(2)]
     arrays = [[np.full((n_nodes, side), np.nan, dtype=dt)
-               for dt in (np.float64, np.float32, np.float32)] for _ in range(2)]
+               for dt in (np.float64, np.float32, np.float32, np.float32)] for _ in range(2)]
     seen = np.zeros(n_nodes, dtype=bool)
     for r in results:
         if seen[r.nodes].any():
@@ -703,6 +710,11 @@ def merge(results: list[TileResult], n_nodes: int, config: PipelineConfig):
             arrays[e][0][r.nodes] = r.uni[e]
             arrays[e][1][r.nodes] = r.correction[e]
             arrays[e][2][r.nodes] = r.log_variance[e]
+            if r.epistemic[e] is not None:
+                arrays[e][3][r.nodes] = r.epistemic[e]
+    if config.epistemic == "none":
+        for a in arrays:
+            a[3] = None
     return tuple(cells), tuple(tuple(a) for a in arrays)
 
 

@@ -44,3 +44,18 @@ def test_ci_runs_the_readme_install_and_test_commands():
     assert install in ci
     assert tests in ci
     assert demo.split("--out")[0].strip() in ci
+
+
+def test_the_validation_world_is_independent_of_the_engine():
+    """``validation/`` imports nothing of ``core`` or ``app``, and the engine never imports it."""
+    import validation
+
+    names = [m.name for m in pkgutil.iter_modules(validation.__path__, "validation.")]
+    code = ("import sys\n" + "".join(f"import {m}\n" for m in names) +
+            "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('core', 'app'))))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT)
+    assert out.stdout.strip() == "" and len(names) >= 3
+    for source in [*(ROOT / "core").glob("*.py"), *(ROOT / "app").rglob("*.py")]:
+        assert not re.search(r"^\s*(from|import) validation", source.read_text(), re.M), source

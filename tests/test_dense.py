@@ -25,7 +25,8 @@ from core.network import UNet
 from core.nodes import NodeGrid, NodeSquares
 from core.progress import Progress
 
-CONFIG = PipelineConfig(device="cpu")
+# Dense mode is one pass per cell; its parity with patches is about that pass.
+CONFIG = PipelineConfig(device="cpu", epistemic="none")
 CRS_2180 = CRS.from_epsg(2180)
 #: A random field on global lattice cells: column ``COL0 + j``, southward row ``T0 + i``.
 COL0, T0 = 11_320_003, -4_880_009
@@ -137,8 +138,8 @@ def _dense_vs_patches(model, raster: Raster):
     assert squares.fits.all()
     # Batches of 8: from 16 patches on, PyTorch's reference kernel of the first
     # convolution sums in another order, which would hide the geometry under rounding.
-    patch_corr, patch_logvar = predict_squares(raster.values, squares, squares.fits, model,
-                                               CONFIG.replace(batch_size=8))
+    patch_corr, patch_logvar, _ = predict_squares(raster.values, squares, squares.fits, model,
+                                                  CONFIG.replace(batch_size=8))
     corr, logvar = predict_dense(raster, model, CONFIG)
     matched = (nodes.ix % 2 == 0) & (nodes.iy % 2 == 0)
     assert 0 < matched.sum() < len(nodes)

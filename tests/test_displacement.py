@@ -130,3 +130,41 @@ def test_baseline_is_the_median_of_all_points():
     np.testing.assert_allclose(res.z1, [2.0, 5.0])
     np.testing.assert_allclose(res.dz, [-1.0, -0.75])
     assert res.method == "none" and rethreshold(res, 0.1) is res
+
+
+def _random_cells(rng, n, m, ties=False):
+    uni = 250 + rng.normal(scale=0.3, size=(n, m))
+    corr = rng.gamma(1.0, 0.2, size=(n, m)).astype(np.float32)
+    logvar = rng.normal(-3.5, 1.0, size=(n, m)).astype(np.float32)
+    if ties:    # repeated values and uncertainties, as quantised data give
+        uni = np.round(uni, 1)
+        corr = np.round(corr, 1).astype(np.float32)
+        logvar = np.round(logvar).astype(np.float32)
+    uni[rng.random((n, m)) < 0.1] = np.nan          # empty cells
+    corr[rng.random((n, m)) < 0.02] = 7.0           # beyond the 5 m limit
+    return uni, corr, logvar
+
+
+@pytest.mark.parametrize("m, ties", [(400, False), (400, True), (1, False), (7, True),
+                                     (37, False)])
+def test_prefix_medians_equal_the_masked_medians_exactly(m, ties):
+    from core.displacement import _masked_sorted_median, median_of_passing
+
+    rng = np.random.default_rng(m)
+    cells = EpochCells.build(*_random_cells(rng, 300, m, ties), CONFIG.max_correction)
+    assert cells.prefix_median is not None
+    u = np.sort(cells.u_sorted[np.isfinite(cells.u_sorted)])
+    # Limits between, on and just around the cells' own u, and beyond all of them.
+    ulims = [0.001, 0.03, 0.1, 0.15, 0.2, 1.0, 100.0, *u[:: max(1, u.size // 25)].tolist(),
+             *(np.nextafter(u[::50], np.float32(np.inf))).tolist()]
+    for ulim in ulims:
+        z, nu, used = median_of_passing(cells, float(ulim))
+        want_z, want_used = _masked_sorted_median(cells.value_sorted, cells.u_of_value < ulim)
+        np.testing.assert_array_equal(used, want_used)
+        np.testing.assert_array_equal(z, want_z)
+    # And against np.median itself, at a few limits.
+    for ulim in (0.03, 0.15, 100.0):
+        z, _, _ = median_of_passing(cells, ulim)
+        ref = [np.median(row[cu < ulim]) if (cu < ulim).any() else np.nan
+               for row, cu in zip(cells.value_sorted, cells.u_of_value)]
+        np.testing.assert_allclose(z, ref, rtol=0, atol=1e-9)

@@ -502,3 +502,42 @@ def test_cli_evaluates_a_real_run(tmp_path, bare_pair):
     assert m["determined_pct"] == 100.0 and m["n_outliers"] == 0
     assert m["rmse_m"] == pytest.approx(0.30, abs=0.01)
     assert m["class_counts"][1] == m["n_determined"]
+
+
+def test_metrics_by_land_cover_from_the_reference_csv(tmp_path, result):
+    # result: dz −0.50, +0.25 and a sparse node; reference 0 everywhere.
+    ref = _write_csv(tmp_path / "ref.csv", ["node_id", "dz_m", "land_cover"],
+                     [["10_20", "0", "maize"], ["11_20", "0", "bare"], ["10_19", "0", "maize"]])
+    reference = reference_from_csv(ref, result.nodes)
+    assert reference.land_cover.tolist() == ["maize", "bare", "maize"]
+    from core.evaluation import metrics_by_land_cover, worst_land_cover
+
+    rows = {r.land_cover: r for r in metrics_by_land_cover(evaluate(result, reference))}
+    assert sorted(rows) == ["bare", "maize"]
+    # maize: one determined node (−0.50 m, an outlier) and one sparse node.
+    assert rows["maize"].metrics.n_reference == 2 and rows["maize"].metrics.n_determined == 1
+    assert rows["maize"].metrics.outliers_pct == 100.0
+    assert rows["maize"].median_error_m == pytest.approx(-0.50)
+    assert rows["bare"].median_error_m == pytest.approx(0.25)
+    assert rows["bare"].metrics.rmse_m == pytest.approx(0.25)
+    assert worst_land_cover(list(rows.values())).land_cover == "maize"
+    # Without the column there is nothing per class.
+    plain = reference_from_csv(_write_csv(tmp_path / "plain.csv", ["node_id", "dz_m"],
+                                          [["10_20", "0"]]), result.nodes)
+    assert plain.land_cover is None and metrics_by_land_cover(evaluate(result, plain)) == []
+
+
+def test_cli_reports_the_worst_land_cover(tmp_path, capsys):
+    folder = _write_run(tmp_path / "run", [0.10, -0.20, 0.0])
+    ref = _write_csv(tmp_path / "ref.csv", ["x", "y", "dz_m", "land_cover"],
+                     [["100", "200", "0", "cereal"], ["110", "200", "0", "rapeseed"],
+                      ["100", "190", "0", "cereal"]])
+    out = tmp_path / "eval"
+    assert _cli([folder, "--reference", ref, "--out", out]) == 0
+    assert "worst land cover rapeseed, median error -20.0 cm over 1 determined nodes" \
+        in capsys.readouterr().out
+    rows = list(csv.DictReader(open(out / "by_land_cover.csv", newline="")))
+    assert [(r["land_cover"], r["median_error_cm"], r["nodes"]) for r in rows] == [
+        ("cereal", "10.0", "2"), ("rapeseed", "-20.0", "1")]
+    record = json.loads((out / "metrics.json").read_text())["variants"][0]
+    assert [c["land_cover"] for c in record["by_land_cover"]] == ["cereal", "rapeseed"]

@@ -4,6 +4,8 @@ A bare canvas on a 100 m × 100 m view (no engine): clicks are sent at the
 pixels of known map coordinates.
 """
 
+import time
+
 import numpy as np
 import pytest
 import gui_conftest  # noqa: F401  (offscreen Qt)
@@ -235,12 +237,16 @@ def test_hover_picking_is_throttled_and_off_while_panning(qtbot, canvas, monkeyp
     picks = []
     real = canvas.node_at
     monkeypatch.setattr(canvas, "node_at", lambda x, y: picks.append((x, y)) or real(x, y))
-    # 40 moves in one burst (faster than the hover interval): at most one pick
+    # 40 moves in one burst: the single-shot timer picks at most once per interval,
+    # however long the burst takes on a loaded machine (no wall-clock assumption).
+    interval = canvas._hover_timer.interval()
+    t0 = time.monotonic()
     for k in range(40):
         qtbot.mouseMove(canvas.viewport(), pos=_pixel(canvas, X0 + 10 + k, Y0 + 50))
-    assert len(picks) <= 1
-    qtbot.wait(3 * canvas._hover_timer.interval())
-    assert 1 <= len(picks) <= 2
+    allowed = 1 + int(1000 * (time.monotonic() - t0) // interval)
+    assert len(picks) <= min(allowed, 40)
+    qtbot.wait(3 * interval)
+    assert 1 <= len(picks) <= allowed + 1
     # a drag (panning) never picks
     picks.clear()
     start = _pixel(canvas, X0 + 50, Y0 + 50)

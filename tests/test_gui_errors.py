@@ -4,6 +4,7 @@ import logging
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 from gui_conftest import dialogs, settings, window  # noqa: F401
@@ -164,3 +165,36 @@ def test_worker_processes_start_from_a_fork_server_on_linux(monkeypatch, platfor
     monkeypatch.setattr(multiprocessing, "set_start_method", chosen.append)
     use_forkserver(platform)
     assert chosen == expected
+
+
+def test_missing_xcb_libraries_are_named_with_their_packages():
+    from app.gui.main import platform_problem, uses_xcb
+
+    assert uses_xcb({"DISPLAY": ":0"}, "linux") and not uses_xcb({"DISPLAY": ":0"}, "darwin")
+    assert not uses_xcb({"DISPLAY": ":0", "QT_QPA_PLATFORM": "offscreen"}, "linux")
+    assert uses_xcb({"QT_QPA_PLATFORM": "xcb:display=:1"}, "linux")
+    assert not uses_xcb({"DISPLAY": ":0", "WAYLAND_DISPLAY": "w", "XDG_SESSION_TYPE": "wayland"},
+                        "linux")
+
+    def load(name):
+        if name in ("libxcb-icccm.so.4", "libxcb-cursor.so.0"):
+            raise OSError(f"{name}: cannot open shared object file")
+
+    message = platform_problem({"DISPLAY": ":0"}, "linux", load=load)
+    assert message.count("\n") == 0
+    assert "libxcb-cursor.so.0, libxcb-icccm.so.4" in message
+    assert "sudo apt install libxcb-cursor0 libxcb-icccm4 " in message
+    assert platform_problem({"DISPLAY": ":0"}, "linux", load=lambda name: None) is None
+    assert platform_problem({"QT_QPA_PLATFORM": "offscreen"}, "linux", load=load) is None
+
+
+def test_gui_command_exits_with_one_line_when_a_platform_library_is_missing(tmp_path):
+    # A loader path that hides nothing, and a fake DISPLAY: the check runs before Qt loads.
+    probe = ("import sys, app.gui.main as m\n"
+             "m.missing_libraries = lambda names=m.XCB_LIBRARIES, load=None: ['libxcb-icccm.so.4']\n"
+             "sys.exit(m.main([]))\n")
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "DISPLAY": ":97"}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
+                         timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "libxcb-icccm4" in out.stderr

@@ -621,3 +621,16 @@ def test_record_of_header_scales_offsets_and_copc():
     record = inspect_cloud(EDGE / "pdal/simple.las").to_record()
     assert record["copc"] is False
     assert record["scales"] == [0.01, 0.01, 0.01] and len(record["offsets"]) == 3
+
+
+def test_a_file_that_is_not_las_is_described_in_plain_words(tmp_path):
+    (tmp_path / "notes.las").write_text("this is not a point cloud\n")
+    (tmp_path / "binary.las").write_bytes(bytes([0, 159, 146, 150]) + bytes(400))
+    with pytest.raises(PointCloudFormatError) as text:
+        inspect_cloud(tmp_path / "notes.las")
+    assert 'starts with "this", where a LAS file starts with "LASF"' in str(text.value)
+    with pytest.raises(PointCloudFormatError) as binary:
+        inspect_cloud(tmp_path / "binary.las")
+    assert "the bytes 00 9F 92 96" in str(binary.value)
+    for error in (text.value, binary.value):
+        assert "b'" not in str(error) and 'b"' not in str(error)

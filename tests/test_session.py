@@ -151,3 +151,20 @@ def test_unreadable_comparisons_are_refused(tmp_path, unet_result):
     junk.write_bytes(b"PK\x03\x04 not really a zip")
     with pytest.raises(InputFileError):
         load_comparison(junk)
+
+
+def test_epistemic_cells_and_calibration_round_trip(tmp_path, unet_result):
+    d = unet_result.displacement
+    assert unet_result.record["model"]["uncertainty"]["epistemic"] == "tta"
+    rng = np.random.default_rng(2)
+    cells = tuple(dataclasses.replace(
+        type(e).build(e.uni, e.correction, e.log_variance, d.config.max_correction,
+                      rng.uniform(0, 0.04, e.uni.shape).astype(np.float32), 1.3))
+        for e in d.predictions)
+    moved = unet_result.__class__(dataclasses.replace(d, predictions=cells), unet_result.crs,
+                                  unet_result.region, unet_result.record)
+    back = load_result(save_result(tmp_path / "e.npz", moved)).displacement
+    for e1, e2 in zip(cells, back.predictions):
+        np.testing.assert_array_equal(e1.epistemic, e2.epistemic)
+        assert e2.u_scale == 1.3
+        np.testing.assert_array_equal(e1.u_sorted, e2.u_sorted)

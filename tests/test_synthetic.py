@@ -50,3 +50,66 @@ def test_bad_specs_name_the_value():
         SceneSpec(vegetation=1.5)
     with pytest.raises(ParameterError, match="covers"):
         SceneSpec(covers=("bare", "jungle"))
+
+
+def test_version_3_options_at_their_defaults_draw_nothing_new():
+    scene = Scene(SceneSpec(seed=3, size=10.0, margin=2.0, density=300.0, trees_per_ha=20))
+    assert scene.road_edges.size == scene.ditch_edges.size == 0
+    assert len(scene.gaps) == len(scene.shadows) == 0 and scene.smear == 0
+    assert (scene.ground_factor == 1).all()
+
+
+def test_a_ditch_is_ground_and_a_road_is_bare_and_raised():
+    spec = SceneSpec(seed=6, size=30.0, margin=4.0, density=300.0, covers=("grass", "grass"),
+                     trees_per_ha=0.0, hedges=False, hole_fraction=0.0, basin_depth=0.0,
+                     epoch_offset=0.0, microrelief=0.0, roads=1, ditches=1)
+    scene = Scene(spec)
+    # Points along the across-strip axis through the ditch's and the road's centres.
+    a = scene.strip_angle
+    cx, cy = spec.centre
+    for edge, sign in ((scene.ditch_edges[0], -1), (scene.road_edges[0], +1)):
+        x, y = np.array([cx + edge * np.cos(a)]), np.array([cy + edge * np.sin(a)])
+        depth = scene.ground(x, y, 1) - scene.terrain(x, y)
+        assert np.sign(depth[0]) == sign and abs(depth[0]) >= 0.05
+    x, y, z = scene.points(1)
+    strip, across = scene._strip(x, y)
+    on_road = np.abs(across - scene.road_edges[0]) < 0.5 * scene.road_half[0]
+    # No vegetation on the road: its points lie on the ground within the noise.
+    assert np.abs(z - scene.ground(x, y, 1))[on_road].max() < 6 * spec.noise
+
+
+def test_closed_tall_maize_hides_the_ground():
+    base = dict(seed=8, size=12.0, margin=2.0, density=400.0, covers=("maize", "maize"),
+                trees_per_ha=0.0, hedges=False, hole_fraction=0.0, basin_depth=0.0)
+    open_maize = Scene(SceneSpec(**base))
+    closed = Scene(SceneSpec(**base, canopy_closure=1.0, tall_crops=1.0))
+    ground_seen = []
+    for scene in (open_maize, closed):
+        x, y, z = scene.points(2)
+        ground_seen.append(np.mean(z - scene.ground(x, y, 2) < 0.1))
+    assert ground_seen[1] < 0.5 * ground_seen[0]
+    assert 2.0 < closed.height.max() <= 3.6
+
+
+def test_matching_artefacts_add_blunders_and_bridges():
+    base = dict(seed=9, size=12.0, margin=2.0, density=400.0, covers=("cereal", "cereal"),
+                trees_per_ha=0.0, hedges=False, hole_fraction=0.0)
+    clean, messy = Scene(SceneSpec(**base)), Scene(SceneSpec(**base, matching=1.0))
+    residual = []
+    for scene in (clean, messy):
+        x, y, z = scene.points(2)
+        residual.append(z - scene.ground(x, y, 2))
+    # Bridging lifts the points that saw the ground; blunders reach far below it.
+    assert np.mean(residual[1] < 0.05) < np.mean(residual[0] < 0.05)
+    assert residual[1].min() < residual[0].min() - 0.5
+
+
+def test_random_specs_of_version_3_span_tall_closed_canopies():
+    specs = [SceneSpec.random(s) for s in range(40)]
+    assert min(s.density for s in specs) < 200 and max(s.density for s in specs) > 2000
+    assert max(s.canopy_closure for s in specs) > 0.6 and max(s.tall_crops for s in specs) > 0.5
+    assert any(s.roads for s in specs) and any(s.ditches for s in specs)
+    with pytest.raises(ParameterError, match="roads"):
+        SceneSpec(roads=-1)
+    with pytest.raises(ParameterError, match="matching"):
+        SceneSpec(matching=2.0)

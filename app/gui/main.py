@@ -19,6 +19,19 @@ from pathlib import Path
 EXIT_NO_DISPLAY = 2
 LOG_NAME = "gui.log"
 
+#: What Qt's xcb platform plugin loads, with the Debian/Ubuntu package of each
+#: (read off ``ldd`` of PySide6's ``libqxcb.so`` and ``libQt6XcbQpa.so``).
+XCB_LIBRARIES = {
+    "libxcb.so.1": "libxcb1", "libxcb-cursor.so.0": "libxcb-cursor0",
+    "libxcb-icccm.so.4": "libxcb-icccm4", "libxcb-image.so.0": "libxcb-image0",
+    "libxcb-keysyms.so.1": "libxcb-keysyms1", "libxcb-randr.so.0": "libxcb-randr0",
+    "libxcb-render.so.0": "libxcb-render0", "libxcb-render-util.so.0": "libxcb-render-util0",
+    "libxcb-shape.so.0": "libxcb-shape0", "libxcb-shm.so.0": "libxcb-shm0",
+    "libxcb-sync.so.1": "libxcb-sync1", "libxcb-util.so.1": "libxcb-util1",
+    "libxcb-xfixes.so.0": "libxcb-xfixes0", "libxcb-xkb.so.1": "libxcb-xkb1",
+    "libxkbcommon.so.0": "libxkbcommon0", "libxkbcommon-x11.so.0": "libxkbcommon-x11-0",
+}
+
 
 def display_problem(environ=os.environ, platform: str = sys.platform) -> str | None:
     """Why no window can open here, or ``None`` when one can (or we cannot tell)."""
@@ -29,6 +42,50 @@ def display_problem(environ=os.environ, platform: str = sys.platform) -> str | N
     return ("subsidence-gui: no display: neither DISPLAY nor WAYLAND_DISPLAY is set. Start it "
             "from a desktop session (or over ssh -X), or set QT_QPA_PLATFORM=offscreen to run "
             "it without a screen.")
+
+
+def uses_xcb(environ=os.environ, platform: str = sys.platform) -> bool:
+    """Whether Qt will open its window through the X11 (xcb) platform plugin."""
+    if not platform.startswith("linux"):
+        return False
+    chosen = environ.get("QT_QPA_PLATFORM", "")
+    if chosen:
+        return chosen.split(":")[0] == "xcb"
+    wayland = environ.get("WAYLAND_DISPLAY") and environ.get("XDG_SESSION_TYPE") == "wayland"
+    return bool(environ.get("DISPLAY")) and not wayland
+
+
+def missing_libraries(names=XCB_LIBRARIES, load=None) -> list[str]:
+    """The shared libraries of ``names`` that the dynamic loader cannot find."""
+    import ctypes
+
+    load = load or ctypes.CDLL
+    missing = []
+    for name in names:
+        try:
+            load(name)
+        except OSError:
+            missing.append(name)
+    return missing
+
+
+def platform_problem(environ=os.environ, platform: str = sys.platform, load=None) -> str | None:
+    """Why Qt's xcb plugin would abort here (a one-line message), or ``None``.
+
+    Qt aborts the process, printing at best a hint about ``xcb-cursor0``, when
+    a library its X11 plugin needs is missing; this finds them first and names
+    the packages that provide them.
+    """
+    if not uses_xcb(environ, platform):
+        return None
+    missing = missing_libraries(load=load)
+    if not missing:
+        return None
+    packages = " ".join(XCB_LIBRARIES[name] for name in missing)
+    return (f"subsidence-gui: cannot open a window: Qt's X11 (xcb) platform needs "
+            f"{', '.join(missing)}, not installed here; on Debian/Ubuntu: sudo apt install "
+            f"{packages} (see the README for other systems), or set QT_QPA_PLATFORM=offscreen "
+            "to run without a screen.")
 
 
 def state_dir(environ=os.environ, platform: str = sys.platform) -> Path:
@@ -110,7 +167,7 @@ def create_window(log_path: Path | None):
 
 def run_gui(project: str | Path | None = None, verbose: bool = False) -> int:
     """Open the window (and ``project``), run the event loop, return the exit status."""
-    problem = display_problem()
+    problem = display_problem() or platform_problem()
     if problem:
         print(problem, file=sys.stderr)
         return EXIT_NO_DISPLAY
