@@ -16,7 +16,6 @@ threshold then costs one binary search per node for ``k`` and one lookup.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -72,6 +72,13 @@ class TrainingConfig:
         Draws of an incomplete crop before the image is skipped for this turn.
     base_width : int
         Filters of the first encoder stage (64 in the paper).
+    crop_cells : int
+        Side of the training crops' input (the paper's 204, which gives the
+        20 × 20 cells of one node square). The network is fully
+        convolutional, so a larger valid side (16·m + 12, e.g. 396) trains on
+        ``crop_cells − 184`` cells a side at once: 112 times the supervised
+        cells for about 4 times the arithmetic of a 204 crop. Validation
+        always uses 204 crops, the patches inference runs.
     precision : str
         ``"fp32"``, ``"bf16"`` (autocast) or ``"auto"`` (bf16 on a CUDA GPU
         with bf16 or a CPU with AMX, fp32 otherwise).
@@ -95,6 +102,7 @@ class TrainingConfig:
     epsilon: float = 1e-8
     max_redraws: int = 100
     base_width: int = 64
+    crop_cells: int = 204
     precision: str = "auto"
     device: str = "auto"
     seed: int = 0
@@ -104,7 +112,7 @@ class TrainingConfig:
             if not getattr(self, name) > 0:
                 raise ParameterError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("drop_period", "batch_size", "max_epochs", "validation_frequency",
-                     "patience", "crops_per_image", "max_redraws", "base_width"):
+                     "patience", "crops_per_image", "max_redraws", "base_width", "crop_cells"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value > 0):
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
@@ -468,7 +476,11 @@ def train(train_images: list[TrainingImage], validation_images: list[TrainingIma
     device = select_device(tconfig.device)
     dtype = _autocast_dtype(tconfig.precision, device)
 
-    sampler = CropSampler(train_images, config, tconfig.max_redraws)
+    from core.network import output_size
+
+    crops = config.replace(patch_cells=tconfig.crop_cells,
+                           output_cells=output_size(tconfig.crop_cells))
+    sampler = CropSampler(train_images, crops, tconfig.max_redraws)
     spacing = max(1, round(tconfig.validation_spacing / config.cell_size))
     vx, vt = CropSampler(validation_images, config, 1).grid_crops(spacing)
     log.info("%d training images, %d validation crops, device %s, %s", len(sampler.images),

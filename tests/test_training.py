@@ -134,3 +134,32 @@ def test_cancel_keeps_resumable_state(tmp_path):
                                precision="fp32", max_epochs=50),
                 cancelled=lambda: len(calls.append(1) or calls) > 3)
     assert res.stopped == "cancelled" and (tmp_path / "c" / "last.pt").exists()
+
+
+def test_large_crops_train_many_cells_and_keep_the_204_convention(tmp_path, monkeypatch):
+    from core import network
+
+    images = [_ramp_image(h=420, w=420, name=f"r{i}") for i in range(2)]
+    seen = []
+
+    original = network.heteroscedastic_loss
+
+    def spy(pred, target, mask=None):
+        seen.append(tuple(target.shape[-2:]))
+        return original(pred, target, mask)
+
+    monkeypatch.setattr(network, "heteroscedastic_loss", spy)
+    tconfig = TrainingConfig(base_width=4, batch_size=2, crops_per_image=1, max_epochs=1,
+                             validation_frequency=1, patience=50, precision="fp32", seed=2,
+                             crop_cells=396)
+    res = train(images, images[:1], tmp_path / "big", tconfig)
+    # Training batches are 396-cell crops with 212 × 212 targets; validation stays at 204 / 20.
+    assert (212, 212) in seen and (20, 20) in seen
+    loaded = load_checkpoint(res.best_checkpoint)
+    assert loaded.input_convention["patch_cells"] == 204
+    assert loaded.training["config"]["crop_cells"] == 396
+    with pytest.raises(ParameterError):
+        TrainingConfig(crop_cells=0)
+    with pytest.raises(ParameterError, match="205"):
+        train(images, images[:1], tmp_path / "bad", TrainingConfig(
+            **{**tconfig.__dict__, "crop_cells": 205}))
