@@ -28,51 +28,31 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from core.calibration import Z95, cell_errors  # noqa: E402
 from core.config import PipelineConfig  # noqa: E402
+from core.inference import frames  # noqa: E402
 from core.network import load_checkpoint  # noqa: E402
-from core.training import CropSampler, TrainingImage, image_from_rasters, image_from_scene  # noqa: E402
+from core.training import CropSampler, image_from_points, image_from_scene  # noqa: E402
 
 
-def validation_images(seed: int, size: float, config: PipelineConfig) -> list[TrainingImage]:
+def validation_images(seed: int, size: float, config: PipelineConfig) -> list:
     """Both epochs of a scene of the independent validation world, as images."""
-    from core.grid import GridSpec
-    from core.gridding import grid_lowest
-    from core.outliers import remove_outliers
     from validation.world import SCENARIOS, build
 
-    names = sorted(SCENARIOS)
-    world = build(names[seed % len(names)], seed, size=size)
-    out = []
-    for epoch in (1, 2):
-        x, y, z = world.points(epoch)
-        grid = GridSpec.covering(*world.bounds, config.cell_size, align=config.sparse_cell)
-        uni = grid_lowest([(x, y, z)], grid)
-        clean = remove_outliers(uni.z, config).uni.values
-        cols = (grid.col0 + np.arange(grid.ncols) + 0.5) * grid.res
-        rows = (grid.row0 - np.arange(grid.nrows) + 0.5) * grid.res
-        cx, cy = np.meshgrid(cols, rows)
-        ref = world.ground(cx.ravel(), cy.ravel(), epoch).reshape(grid.shape)
-        out.append(image_from_rasters(clean, ref, config, f"{names[seed % len(names)]} {epoch}"))
-    return out
+    name = sorted(SCENARIOS)[seed % len(SCENARIOS)]
+    world = build(name, seed, size=size)
+    return [image_from_points(world.points(epoch),
+                              lambda x, y, e=epoch: world.ground(x, y, e), world.bounds,
+                              config, f"{name} {epoch}") for epoch in (1, 2)]
 
 
-def forward(model, x, k: int, dropout: bool):
-    """One pass over the crops ``x`` in dihedral frame ``k``, mapped back."""
+def set_dropout(model, on: bool) -> None:
+    """Switch the network's own dropout layers on (Monte-Carlo dropout) or off."""
     import torch
-
-    def dihedral(t, k, inverse=False):
-        if not inverse:
-            t = torch.flip(t, dims=(-1,)) if k >= 4 else t
-            return torch.rot90(t, k % 4, dims=(-2, -1))
-        t = torch.rot90(t, -(k % 4), dims=(-2, -1))
-        return torch.flip(t, dims=(-1,)) if k >= 4 else t
 
     for m in model.modules():
         if isinstance(m, torch.nn.Dropout):
-            m.train(dropout)
-    with torch.inference_mode():
-        y = model(dihedral(torch.from_numpy(x), k)).float()
-    return dihedral(y, k, inverse=True).numpy()
+            m.train(on)
 
 
 def main() -> None:
@@ -88,8 +68,9 @@ def main() -> None:
     torch.manual_seed(0)
     config = PipelineConfig()
     model = load_checkpoint(args.model).model
-    ways = {"aleatoric": [(0, False)], "tta": [(k, False) for k in range(8)],
-            "mc": [(0, True)] * args.passes, "tta+mc": [(k, True) for k in range(8)]}
+    # Each way: the frames of its passes and whether dropout stays on.
+    ways = {"aleatoric": (frames("none"), False), "tta": (frames("tta"), False),
+            "mc": (frames("none") * args.passes, True), "tta+mc": (frames("tta"), True)}
     pooled = {w: [] for w in ways}
     for seed in args.seeds:
         if args.world == "synthetic":
@@ -99,14 +80,10 @@ def main() -> None:
         else:
             images = validation_images(seed, args.size, config)
         x, t = CropSampler(images, config, 1).grid_crops(100)
-        for way, frames in ways.items():
+        for way, (ks, dropout) in ways.items():
             t0 = time.perf_counter()
-            ys = np.stack([np.concatenate([forward(model, x[s:s + 16], k, d)
-                                           for s in range(0, len(x), 16)]) for k, d in frames])
-            corr = ys[:, :, 0].mean(0)
-            var = np.exp(ys[:, :, 1]).mean(0) + ys[:, :, 0].var(0)
-            keep = np.abs(t) <= config.max_correction
-            pooled[way].append((corr[keep] - t[keep], np.sqrt(var[keep])))
+            set_dropout(model, dropout)
+            pooled[way].append(cell_errors(model, x, t, ks, config.max_correction))
             print(f"seed {seed} {way:9s} {len(x)} crops {time.perf_counter() - t0:5.1f} s",
                   flush=True)
     print("\n| way | RMSE m | within 1.96u % | pass u<15cm % | of those |err|>30cm % | median u m |")
@@ -115,7 +92,7 @@ def main() -> None:
         err = np.concatenate([a for a, _ in parts])
         u = np.concatenate([b for _, b in parts])
         passing = u < 0.15
-        print(f"| {way} | {np.sqrt(np.mean(err ** 2)):.3f} | {100 * np.mean(np.abs(err) <= 1.96 * u):.1f}"
+        print(f"| {way} | {np.sqrt(np.mean(err ** 2)):.3f} | {100 * np.mean(np.abs(err) <= Z95 * u):.1f}"
               f" | {100 * passing.mean():.1f} | {100 * np.mean(np.abs(err[passing]) > 0.30):.2f}"
               f" | {np.median(u):.3f} |")
 

@@ -55,7 +55,7 @@ def scale_of(training: dict, epistemic: str) -> float:
     return float(scale)
 
 
-def cell_errors(model, crops: np.ndarray, targets: np.ndarray, epistemic: str,
+def cell_errors(model, crops: np.ndarray, targets: np.ndarray, ks: tuple[int, ...],
                 max_correction: float, batch: int = 16, progress=None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Correction errors and uncalibrated ``u`` of every output cell of ``crops``.
@@ -63,15 +63,16 @@ def cell_errors(model, crops: np.ndarray, targets: np.ndarray, epistemic: str,
     ``crops`` are network inputs ``(n, 1, patch, patch)``, ``targets`` the
     true corrections ``(n, out, out)``; cells whose target exceeds
     ``max_correction`` (left out of training, 2.1.2) are left out here too.
-    The network runs as inference does for ``epistemic`` (:mod:`core.inference`).
+    The network runs in the dihedral frames ``ks`` and its passes are mixed
+    as inference does (:func:`core.inference.frames` gives a mode's frames).
     """
     import torch
 
-    from core.inference import frames, mixture, run_frames
+    from core.displacement import combined_uncertainty
+    from core.inference import mixture, run_frames
     from core.progress import Progress
 
     progress = progress or Progress()
-    ks = frames(epistemic)
     errors, us = [], []
     with torch.inference_mode():
         for s in range(0, len(crops), batch):
@@ -80,10 +81,9 @@ def cell_errors(model, crops: np.ndarray, targets: np.ndarray, epistemic: str,
             t = targets[s:s + batch]
             keep = np.abs(t) <= max_correction
             errors.append((c - t)[keep])
-            us.append(np.sqrt(np.exp(lv.astype(np.float64)) + ep)[keep])
+            us.append(combined_uncertainty(lv, ep)[keep])
             progress.step(min(s + batch, len(crops)) / len(crops),
-                          f"calibration ({epistemic}): {min(s + batch, len(crops))} of "
-                          f"{len(crops)} patches")
+                          f"calibration: {min(s + batch, len(crops))} of {len(crops)} patches")
     return np.concatenate(errors), np.concatenate(us)
 
 
@@ -95,13 +95,14 @@ def calibrate(model, crops: np.ndarray, targets: np.ndarray, max_correction: flo
     for every mode of :data:`core.config.EPISTEMIC` (or ``modes``).
     """
     from core.config import EPISTEMIC
+    from core.inference import frames
     from core.progress import Progress
 
     progress = progress or Progress()
     modes = tuple(modes or EPISTEMIC)
     out = {}
     for i, mode in enumerate(modes):
-        err, u = cell_errors(model, crops, targets, mode, max_correction,
+        err, u = cell_errors(model, crops, targets, frames(mode), max_correction,
                              progress=progress.sub(i / len(modes), (i + 1) / len(modes)))
         scale = fit_scale(err, u)
         out[mode] = {"u_scale": scale, "coverage_before": coverage(err, u),

@@ -465,7 +465,7 @@ def dense_displacement(epoch1: DenseEpoch, epoch2: DenseEpoch, resolution: float
             e = EpochCells.build(_blocks_of(epoch.uni.values, *at),
                                  _blocks_of(epoch.correction.values, *at),
                                  _blocks_of(epoch.log_variance.values, *at),
-                                 config.max_correction)
+                                 config.max_correction, prefix=False)
             zi, _, used = median_of_passing(e, ulim)
             ok &= ~sparse & (used > 0)
             medians.append(zi)

@@ -64,9 +64,9 @@ class EpochCells:
     prefix_median : ndarray of float64, optional
         ``(n, cells + 1)``: the median corrected value of the first ``k``
         cells in ``u`` order (``NaN`` for ``k = 0``), the cells that pass any
-        ``ulim`` between the ``k``-th and the next ``u``. Left out (``None``)
-        for very large squares, which then take the masked path
-        (:func:`_masked_sorted_median`), with the same result.
+        ``ulim`` between the ``k``-th and the next ``u``. ``None`` when built
+        for a single threshold (dense mode's blocks), which then takes the
+        masked path (:func:`_masked_sorted_median`), with the same result.
     """
 
     uni: np.ndarray
@@ -82,11 +82,13 @@ class EpochCells:
     @classmethod
     def build(cls, uni: np.ndarray, correction: np.ndarray, log_variance: np.ndarray,
               max_correction: float, epistemic: np.ndarray | None = None,
-              u_scale: float = 1.0) -> EpochCells:
+              u_scale: float = 1.0, prefix: bool = True) -> EpochCells:
         """Assemble from ``(n, cells)`` arrays and sort once for re-thresholding.
 
         ``epistemic`` (default zero) and ``u_scale`` (default 1) give the
-        combined uncertainty :func:`combined_uncertainty`.
+        combined uncertainty :func:`combined_uncertainty`. ``prefix`` builds
+        the prefix medians that make every later threshold cheap; a caller
+        that thresholds once leaves it off.
         """
         uni = np.asarray(uni, dtype=np.float64)
         correction = np.asarray(correction, dtype=np.float32)
@@ -107,14 +109,14 @@ class EpochCells:
         order = np.argsort(value, axis=1, kind="stable")
         u_sorted = np.sort(u, axis=1)
         value_sorted = np.take_along_axis(value, order, axis=1)
-        prefix = None
-        if u.shape[1] <= PREFIX_MAX_CELLS:
+        medians = None
+        if prefix:
             lo, hi = _prefix_medians(order, u)
-            prefix = 0.5 * (np.take_along_axis(value_sorted, lo, axis=1)
-                            + np.take_along_axis(value_sorted, hi, axis=1))
-            prefix[:, 0] = np.nan
+            medians = 0.5 * (np.take_along_axis(value_sorted, lo, axis=1)
+                             + np.take_along_axis(value_sorted, hi, axis=1))
+            medians[:, 0] = np.nan
         return cls(uni, correction, log_variance, epistemic, float(u_scale), value_sorted,
-                   np.take_along_axis(u, order, axis=1), u_sorted, prefix)
+                   np.take_along_axis(u, order, axis=1), u_sorted, medians)
 
 
 def uncertainty(log_variance: np.ndarray) -> np.ndarray:
@@ -134,11 +136,6 @@ def combined_uncertainty(log_variance: np.ndarray, epistemic: np.ndarray,
     return u if u_scale == 1.0 else (u * np.float32(u_scale)).astype(np.float32)
 
 
-#: Squares of up to this many cells get the prefix-median tables (a node's 400;
-#: dense mode's 10 m blocks would need 40 000 steps to build them).
-PREFIX_MAX_CELLS = 1024
-
-
 def _prefix_medians(value_order: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper median positions (in value order) of every prefix of the cells in u order.
 
@@ -150,6 +147,8 @@ def _prefix_medians(value_order: np.ndarray, u: np.ndarray) -> tuple[np.ndarray,
     operations on one entry per row.
     """
     n, m = u.shape
+    if m > np.iinfo(np.int16).max - 2:
+        raise ParameterError(f"prefix medians take at most 32 765 cells a row, got {m}")
     rows = np.arange(n)
     rank = np.empty_like(value_order)
     np.put_along_axis(rank, value_order, np.arange(m)[None, :], axis=1)

@@ -186,15 +186,13 @@ def _displacement(nodes: NodeGrid, method: str, ulim, arrays: dict[str, np.ndarr
 
 def _predictions(arrays: dict[str, np.ndarray], prefix: str, config: PipelineConfig):
     """The two epochs' :class:`EpochCells` stored as ``prefix + epoch{i}_{name}``."""
-    def extra(i: int, name: str):
-        key = f"{prefix}epoch{i}_{name}"
-        return arrays[key] if key in arrays else None
+    def cells(i: int) -> EpochCells:
+        key = f"{prefix}epoch{i}_"
+        return EpochCells.build(*(arrays[key + name] for name in _CELL_ARRAYS),
+                                config.max_correction, arrays.get(key + "epistemic"),
+                                float(arrays.get(key + "u_scale", 1.0)))
 
-    return tuple(
-        EpochCells.build(*(arrays[f"{prefix}epoch{i}_{name}"] for name in _CELL_ARRAYS),
-                         config.max_correction, extra(i, "epistemic"),
-                         float(extra(i, "u_scale")) if extra(i, "u_scale") is not None else 1.0)
-        for i in (1, 2))
+    return cells(1), cells(2)
 
 
 def _rebuild(meta: dict, arrays: dict[str, np.ndarray]) -> RunResult:

@@ -44,23 +44,21 @@ COVERS = {
     "cereal": dict(height=(0.60, 1.20), ground=0.05, tramlines=True, holes=2.0),
     "rapeseed": dict(height=(1.00, 1.60), ground=0.04, tramlines=True, holes=2.5),
     "maize": dict(height=(2.00, 3.00), ground=0.06, tramlines=False, holes=4.0),
-    # Farm roads are laid along strip edges (never drawn as a strip's cover).
-    "road": dict(height=(0.0, 0.0), ground=1.0, tramlines=False, holes=0.5),
 }
 COVER_NAMES = tuple(COVERS)
 
 #: Covers of the low-vegetation survey (late autumn to early spring), as weights
 #: in COVER_NAMES order: the paper pairs such a survey with a vegetated one.
-_EARLY = (5, 2, 3, 2, 1, 0, 0)
+_EARLY = (5, 2, 3, 2, 1, 0)
 #: Cover of a strip in the vegetated survey given its early cover (weights in
 #: COVER_NAMES order): crops grow or are harvested, bare soil is sown.
 _LATER = {
-    "bare": (3, 0, 0, 2, 1, 2, 0),
-    "stubble": (3, 2, 1, 1, 0, 1, 0),
-    "grass": (1, 1, 6, 0, 0, 0, 0),
-    "cereal": (1, 2, 0, 5, 0, 0, 0),
-    "rapeseed": (1, 2, 0, 0, 4, 0, 0),
-    "maize": (2, 1, 0, 0, 0, 1, 0),
+    "bare": (3, 0, 0, 2, 1, 2),
+    "stubble": (3, 2, 1, 1, 0, 1),
+    "grass": (1, 1, 6, 0, 0, 0),
+    "cereal": (1, 2, 0, 5, 0, 0),
+    "rapeseed": (1, 2, 0, 0, 4, 0),
+    "maize": (2, 1, 0, 0, 0, 1),
 }
 #: Share of a crop's full height reached in the early and in the vegetated survey.
 _GROWTH = ((0.10, 0.35), (0.50, 1.00))
@@ -292,9 +290,9 @@ class Scene:
         hi = np.array([COVERS[c]["height"][1] for c in COVER_NAMES])
         # Stubble is cut to its height; everything else grows with the season.
         grows = self.cover != COVER_NAMES.index("stubble")
-        self.full_height = lo[self.cover] + rng.random((2, n)) * (hi - lo)[self.cover]
-        self.growth = np.where(grows, growth, 1.0)
-        self.height = self.full_height * self.growth
+        full = lo[self.cover] + rng.random((2, n)) * (hi - lo)[self.cover]
+        growth = np.where(grows, growth, 1.0)
+        self.height = full * growth
         # Furrows per strip and epoch: spacing, direction relative to the strip, phase.
         self.furrow = np.stack([rng.uniform(0.25, 0.8, (2, n)), rng.uniform(-0.3, 0.3, (2, n)),
                                 rng.uniform(0, 2 * np.pi, (2, n)), rng.uniform(0.2, 1.0, (2, n))])
@@ -319,17 +317,18 @@ class Scene:
         else:
             self.basin_centre = spec.basin_centre
         self.offset = rng.normal(0, spec.epoch_offset, 2)
-        self._draw_version3(extent)
+        self._draw_version3(extent, full, growth)
 
-    def _draw_version3(self, extent: float) -> None:
+    def _draw_version3(self, extent: float, full: np.ndarray, growth: np.ndarray) -> None:
         """Draw what generator version 3 added, from a stream of its own.
 
+        ``full`` and ``growth`` are the strips' full-grown heights and the share
+        of them reached per epoch, as version 2 drew them (changed in place).
         With its options at their defaults a spec gives the version-2 scene.
         """
         spec = self.spec
         rng = np.random.default_rng([spec.seed, 7])
         n = self.edges.size - 1
-        growth, full = self.growth.copy(), self.full_height.copy()
         # Tall crops: the vegetated survey of a strip (its epoch of more growth)
         # gets a cereal, rapeseed or maize near its tallest.
         tall = rng.random(n) < spec.tall_crops

@@ -203,23 +203,35 @@ def image_from_scene(spec, epoch: int, config: PipelineConfig) -> TrainingImage:
     The reference is the scene's true ground at the cell centres, which is what
     a perfect ALS reference interpolated onto the cells would give.
     """
-    from core.grid import GridSpec
-    from core.gridding import grid_lowest
-    from core.outliers import remove_outliers
     from core.synthetic import Scene
 
     scene = Scene(spec)
-    x, y, z = scene.points(epoch)
-    grid = GridSpec.covering(*spec.bounds, config.cell_size, align=config.sparse_cell)
-    uni = grid_lowest([(x, y, z)], grid)
+    return image_from_points(scene.points(epoch), lambda x, y: scene.ground(x, y, epoch),
+                             spec.bounds, config, f"seed {spec.seed} epoch {epoch}")
+
+
+def image_from_points(points, ground, bounds, config: PipelineConfig,
+                      name: str) -> TrainingImage:
+    """A training image of a cloud whose exact ground is known (a synthetic world).
+
+    ``points`` is ``(x, y, z)``, ``ground(x, y)`` the true ground at any
+    coordinates, ``bounds`` the extent of the data ``(xmin, ymin, xmax, ymax)``.
+    The cloud is gridded and cleaned as the pipeline does; the reference is the
+    ground at the cell centres, input outside ``bounds`` is ``NaN``.
+    """
+    from core.grid import GridSpec
+    from core.gridding import grid_lowest
+    from core.outliers import remove_outliers
+
+    grid = GridSpec.covering(*bounds, config.cell_size, align=config.sparse_cell)
+    uni = grid_lowest([points], grid)
     clean = remove_outliers(uni.z, config).uni.values
     cols = (grid.col0 + np.arange(grid.ncols) + 0.5) * grid.res
     rows = (grid.row0 - np.arange(grid.nrows) + 0.5) * grid.res
     cx, cy = np.meshgrid(cols, rows)
-    reference = scene.ground(cx.ravel(), cy.ravel(), epoch).reshape(grid.shape)
-    inside = ((cx >= spec.bounds[0]) & (cx <= spec.bounds[2])
-              & (cy >= spec.bounds[1]) & (cy <= spec.bounds[3]))
-    return image_from_rasters(clean, reference, config, f"seed {spec.seed} epoch {epoch}", inside)
+    reference = ground(cx.ravel(), cy.ravel()).reshape(grid.shape)
+    inside = (cx >= bounds[0]) & (cx <= bounds[2]) & (cy >= bounds[1]) & (cy <= bounds[3])
+    return image_from_rasters(clean, reference, config, name, inside)
 
 
 def _scene_images(args) -> list[TrainingImage]:
