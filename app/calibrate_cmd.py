@@ -22,26 +22,26 @@ CALIBRATION_SEED_BASE = 4_000_000
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``calibrate`` on the CLI's subparsers."""
-    from app.cli import _number
+    from app.console import add_quiet_flags, number
 
     p = subparsers.add_parser("calibrate", help="fit a model's uncertainty factor (u_scale)",
                               description=__doc__.splitlines()[0])
     p.add_argument("model", type=Path, help="U-Net checkpoint to calibrate")
     p.add_argument("--out", required=True, type=Path, help="calibrated checkpoint to write")
     p.add_argument("--scenes", type=int, default=12, help="held-out scenes (default 12)")
-    p.add_argument("--scene-size", type=_number, default=40.0, help="scene side (m)")
-    p.add_argument("--spacing", type=_number, default=5.0,
+    p.add_argument("--scene-size", type=number, default=40.0, help="scene side (m)")
+    p.add_argument("--spacing", type=number, default=5.0,
                    help="grid of the patches in each scene (m, default 5)")
     p.add_argument("--workers", type=int, default=1, help="processes that build the scenes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    p.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    add_quiet_flags(p)
     p.set_defaults(func=run)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``subsidence calibrate``."""
-    from app.cli import ConsoleProgress
+    from app.console import ConsoleProgress
     from core.calibration import calibrate
     from core.config import PipelineConfig
     from core.errors import OutputError, ParameterError

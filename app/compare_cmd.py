@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``compare`` on the CLI's subparsers."""
+    from app.console import add_crs_flags, add_model_flags, add_output_flags, add_spacing
     from core.comparison import METHOD_NAMES
-    from core.config import EPISTEMIC
 
     p = subparsers.add_parser("compare", help="rank methods and parameter sweeps by TOPSIS",
                               description=__doc__.splitlines()[0])
@@ -26,30 +25,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--region", required=True, help="region polygon (GeoJSON, WKT, shapefile)")
     p.add_argument("--reference", required=True, metavar="zero|CSV|RASTER",
                    help="'zero' for a stable area, a CSV of node dz_m, or a raster")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--methods", default=",".join(METHOD_NAMES),
                    help=f"comma-separated subset of {','.join(METHOD_NAMES)} (default: all)")
     p.add_argument("--postfilter", choices=("iqr", "iqr-detrend"),
                    help="also rank every variant with the moving-window IQR post-filter "
                         "(iqr-detrend: on residuals from a plane fitted per window)")
-    p.add_argument("--model", type=Path, help="U-Net checkpoint (default: the shipped model)")
-    p.add_argument("--spacing", type=float, default=10.0, help="node spacing (m)")
+    add_model_flags(p)
+    add_spacing(p)
     p.add_argument("--workers", type=int, default=1, help="processes for the ground filters")
-    p.add_argument("--crs", help="CRS of epochs whose files carry none")
-    p.add_argument("--region-crs", help="CRS of the region polygon if its file has none")
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
-    p.add_argument("--epistemic", choices=EPISTEMIC, default="tta",
-                   help="U-Net uncertainty: tta (8 grid rotations, default) or none (one pass)")
-    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    p.add_argument("-q", "--quiet", action="store_true", help="print only errors")
-    p.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
+    add_crs_flags(p)
+    add_output_flags(p)
     p.set_defaults(func=run)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``subsidence compare``."""
-    from app.cli import ConsoleProgress
+    from app.console import ConsoleProgress
     from core import comparison, evaluation
     from core.config import PipelineConfig
     from core.export import check_outputs

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 #: Seed of the demo scene: outside the training (< 1e6) and validation seeds.
 DEMO_SEED = 2_000_000
@@ -26,14 +25,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``demo`` on the CLI's subparsers."""
     p = subparsers.add_parser("demo", help="run the method on a synthetic scene and evaluate it",
                               description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, type=Path, help="output folder")
-    p.add_argument("--model", type=Path, help="U-Net checkpoint (default: the shipped model)")
+    from app.console import add_model_flags, add_output_flags, number
+
+    add_model_flags(p, epistemic=False)
     p.add_argument("--seed", type=int, default=DEMO_SEED, help="scene seed")
-    p.add_argument("--size", type=float, default=60.0, help="side of the region (m)")
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N or mps")
-    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    p.add_argument("-q", "--quiet", action="store_true", help="print only errors")
-    p.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
+    p.add_argument("--size", type=number, default=60.0, help="side of the region (m)")
+    add_output_flags(p)
     p.set_defaults(func=run)
     return p
 
@@ -49,7 +46,7 @@ def demo_spec(seed: int, size: float):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``subsidence demo``."""
-    from app.cli import ConsoleProgress
+    from app.console import ConsoleProgress
     from core import evaluation, pipeline
     from core.config import PipelineConfig
     from core.displacement import rethreshold

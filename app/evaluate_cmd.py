@@ -15,11 +15,9 @@ import math
 import sys
 from pathlib import Path
 
+from app.console import EXIT_ERROR, add_output_flags
 from core.errors import SubsidenceError
 
-#: The CLI's status for engine errors (``app.cli.EXIT_ERROR``; not imported,
-#: because ``app.cli`` imports this module).
-EXIT_ERROR = 2
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -35,15 +33,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         help="'zero' for a stable area; a CSV with dz_m and node_id (or x, y); "
                              "or a raster (e.g. GeoTIFF) of reference dz in metres, sampled "
                              "bilinearly at the nodes (a file named zero: ./zero)")
-    parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument("--label", action="append", metavar="NAME",
                         help="method and parameters of a result for the tables; give once per "
                              "RESULT_DIR, in order (default: from its run.json, e.g. "
                              "'U-Net, ulim = 20 cm')")
-    parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    parser.add_argument("-q", "--quiet", action="store_true", help="print only errors")
-    parser.add_argument("-v", "--verbose", action="store_true",
-                        help="print engine log messages")
+    add_output_flags(parser)
     parser.set_defaults(func=run)
     return parser
 

@@ -5,6 +5,9 @@ CRS, the region polygon, ``truth.json`` (the scene's parameters) and
 ``truth.csv``, the true ground of each epoch and the true displacement at
 every node of the region, usable as ``--reference`` by ``evaluate`` and
 ``compare``. The same seed and settings always give the same scene.
+``--relief ALS...`` lays the scene on the real ground relief of one of those
+ALS files (picked, placed, turned and scaled by the seed), as ``train
+--relief`` does for a share of its scenes.
 """
 
 from __future__ import annotations
@@ -23,37 +26,41 @@ TRUTH_CSV = "truth.csv"
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``synth`` on the CLI's subparsers."""
-    from app.cli import _number
+    from app.console import add_output_flags, add_spacing, number
 
     p = subparsers.add_parser("synth", help="write a synthetic two-epoch scene and its truth",
                               description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
-    p.add_argument("--size", type=_number, default=40.0, help="side of the square region (m)")
-    p.add_argument("--margin", type=_number, default=12.0, help="data beyond the region (m)")
+    p.add_argument("--size", type=number, default=40.0, help="side of the square region (m)")
+    p.add_argument("--margin", type=number, default=12.0, help="data beyond the region (m)")
     p.add_argument("--random", action="store_true",
                    help="draw density, slope, crops, holes, trees and basin from the seed "
                         "(otherwise the generator's defaults)")
-    p.add_argument("--density", type=_number, help="points per m² per epoch")
-    p.add_argument("--basin-depth", type=_number, help="largest subsidence (m, positive down)")
-    p.add_argument("--vegetation", type=_number, help="share of cropped strips, 0..1")
-    p.add_argument("--spacing", type=_number, default=10.0, help="node spacing of truth.csv (m)")
+    p.add_argument("--density", type=number, help="points per m² per epoch")
+    p.add_argument("--basin-depth", type=number, help="largest subsidence (m, positive down)")
+    p.add_argument("--vegetation", type=number, help="share of cropped strips, 0..1")
+    p.add_argument("--relief", type=Path, nargs="+", metavar="ALS",
+                   help="ALS LAS/LAZ files with classified ground and a CRS in metres: the "
+                        "terrain takes the detrended relief of one of them instead of "
+                        "procedural waves; unusable files are skipped with a warning")
+    add_spacing(p, what="truth.csv's node")
     p.add_argument("--las", action="store_true", help="write uncompressed LAS instead of LAZ")
-    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    p.add_argument("-q", "--quiet", action="store_true", help="print only errors")
-    p.add_argument("-v", "--verbose", action="store_true", help="print engine log messages")
+    add_output_flags(p)
     p.set_defaults(func=run)
     return p
 
 
 def scene_spec(args: argparse.Namespace):
     """The scene the arguments describe."""
-    from core.synthetic import SceneSpec
+    from app.train_cmd import relief_files
+    from core.synthetic import SceneSpec, draw_relief
 
     spec = (SceneSpec.random(args.seed, size=args.size, margin=args.margin) if args.random
             else SceneSpec(seed=args.seed, size=args.size, margin=args.margin))
     fixed = {k: getattr(args, k) for k in ("density", "basin_depth", "vegetation")
              if getattr(args, k) is not None}
+    if getattr(args, "relief", None):
+        fixed.update(draw_relief(args.seed, relief_files(args.relief), share=1.0))
     return replace(spec, **fixed)
 
 
@@ -96,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
             args.out, {name: (lambda p, src=Path(tmp) / name: shutil.copyfile(src, p))
                        for name in names}, args.overwrite)
     if not args.quiet:
-        print(f"scene seed {spec.seed}, {spec.size:g} m region, {n} nodes in {TRUTH_CSV}; "
+        on = f" on the relief of {spec.relief_file}" if spec.relief_file else ""
+        print(f"scene seed {spec.seed}, {spec.size:g} m region{on}, {n} nodes in {TRUTH_CSV}; "
               f"wrote {', '.join(str(p) for p in written)}", file=sys.stderr)
     return 0

@@ -9,6 +9,9 @@ network never saw. ``--real MANIFEST`` adds images made from real UAV epochs
 and ALS or raster references (the manifest's format is in :mod:`core.targets`);
 its ``split`` column sends a set to training or validation, and
 ``--synthetic 0 --validation-synthetic 0`` trains on real data alone.
+``--relief ALS...`` lays a share (``--relief-share``, half by default) of the
+synthetic scenes on the real ground relief of those ALS files
+(:mod:`core.relief`) instead of procedural waves.
 """
 
 from __future__ import annotations
@@ -62,6 +65,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scene-size", type=float, default=40.0,
                    help="side of each synthetic region in metres (default 40)")
     p.add_argument("--seed-base", type=int, default=0, help="first training scene seed")
+    p.add_argument("--relief", type=Path, nargs="+", metavar="ALS",
+                   help="ALS LAS/LAZ files with classified ground (class 2) and a CRS in "
+                        "metres: synthetic scenes lie on their detrended relief, shifted, "
+                        "rotated and scaled; unusable files are skipped with a warning")
+    p.add_argument("--relief-share", type=float, default=0.5,
+                   help="share of synthetic scenes on real relief when --relief is given "
+                        "(default 0.5)")
     p.add_argument("--real", type=Path, metavar="MANIFEST",
                    help="CSV of real training sets: columns uav, reference (ALS LAS/LAZ or a "
                         "ground raster), and optionally rtk, dsm, region, bbox, split "
@@ -117,15 +127,48 @@ def _file_facts(sets) -> list:
     return [[p, Path(p).stat().st_size, Path(p).stat().st_mtime_ns] for p in paths]
 
 
+def relief_files(paths, share: float = 0.5) -> list[str]:
+    """The usable ``--relief`` files (absolute paths); warns about each skipped one.
+
+    Raises
+    ------
+    ParameterError
+        ``share`` is outside [0, 1], or files were given and none is usable.
+    """
+    from core.errors import ParameterError
+    from core.relief import usable
+
+    if not 0 <= share <= 1:
+        raise ParameterError(f"--relief-share must be in [0, 1], got {share!r}")
+    if not paths:
+        return []
+    kept, refused = usable(paths)
+    for _, reason in refused:      # each reason names its file
+        log.warning("relief file skipped: %s", reason)
+    if not kept:
+        raise ParameterError(f"none of the {len(refused)} --relief files can give a relief: "
+                             f"{refused[0][1]}")
+    return kept
+
+
+def _relief_facts(files: list[str]) -> list:
+    """Path, size and modification time of each relief file (part of the cache key)."""
+    return [[f, Path(f).stat().st_size, Path(f).stat().st_mtime_ns] for f in files]
+
+
 def _images(args, manifest, config, targets, progress):
     """Build (or reuse from the cache) the training and validation images."""
     from core.synthetic import GENERATOR_VERSION, SceneSpec
     from core.targets import images_of_sets
     from core.training import image_settings, synthetic_images
 
-    sets = {"train": [SceneSpec.random(args.seed_base + i, size=args.scene_size)
+    relief = getattr(args, "relief_files", [])
+    relief_share = getattr(args, "relief_share", 0.5)
+    sets = {"train": [SceneSpec.random(args.seed_base + i, size=args.scene_size,
+                                       relief_files=relief, relief_share=relief_share)
                       for i in range(args.synthetic)],
-            "validation": [SceneSpec.random(VALIDATION_SEED_BASE + i, size=args.scene_size)
+            "validation": [SceneSpec.random(VALIDATION_SEED_BASE + i, size=args.scene_size,
+                                            relief_files=relief, relief_share=relief_share)
                            for i in range(args.validation_synthetic)]}
     out = {}
     share = progress.sub(0.0, 0.5 if manifest else 1.0)
@@ -135,6 +178,9 @@ def _images(args, manifest, config, targets, progress):
             continue
         key = {"scenes": len(specs), "first_seed": specs[0].seed, "size": args.scene_size,
                "generator": GENERATOR_VERSION, "pipeline": image_settings(config)}
+        if relief:
+            # Only with --relief, so caches built without it stay valid.
+            key["relief"] = {"files": _relief_facts(relief), "share": relief_share}
 
         def scenes(specs=specs, name=name):
             return {name: synthetic_images(specs, config, args.workers, share)}, None
@@ -168,6 +214,8 @@ def _metadata(args, targets, seeds, reports) -> dict:
                     train_seeds=[seeds["train"][0], seeds["train"][-1]] if seeds["train"] else [],
                     validation_seeds=([seeds["validation"][0], seeds["validation"][-1]]
                                       if seeds["validation"] else []))
+        if getattr(args, "relief_files", None):
+            meta.update(relief_files=args.relief_files, relief_share=args.relief_share)
     if reports is not None:
         data.append(f"real data of {args.real} (core.targets)")
         meta["real"] = {"manifest": str(args.real), "targets": asdict(targets), "sets": reports}
@@ -177,7 +225,7 @@ def _metadata(args, targets, seeds, reports) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``subsidence train``."""
-    from app.cli import ConsoleProgress
+    from app.console import ConsoleProgress
     from core.config import PipelineConfig
     from core.errors import ParameterError
     from core.progress import Progress
@@ -197,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
         if not scenes and not any(s.split == split for s in manifest):
             raise ParameterError(
                 f"no {split} images: {flag} is 0 and no --real manifest row has split {split}")
+    args.relief_files = relief_files(args.relief, args.relief_share)
     config = PipelineConfig()
     progress = ConsoleProgress(enabled=not args.quiet, every_s=30.0)
     train_images, val_images, seeds, reports = _images(args, manifest, config, targets,

@@ -21,11 +21,10 @@ from core.dense import DenseEpoch, node_displacement, predict_dense
 from core.displacement import EpochCells, unet_displacement
 from core.grid import Raster
 from core.gridding import grid_lowest
-from core.inference import predict_squares
+from core.inference import load_model, predict_squares
 from core.nodes import NodeSquares, make_nodes, read_region
-from core.outliers import remove_outliers
-from core.pipeline import load_model, raster_grid
-from core.smoothing import hdgauss
+from core.pipeline import raster_grid
+from core.smoothing import network_input
 from core.synthetic import Scene, SceneSpec
 
 
@@ -48,14 +47,14 @@ def main() -> None:
     max_diff = []
     for epoch in (1, 2):
         uni = grid_lowest([scene.points(epoch)], grid)
-        clean = remove_outliers(uni.z, config)
-        net_input = hdgauss(clean.uni.values, config)
+        prepared = network_input(uni.z, config)
+        clean, net_input = prepared.clean, prepared.hdgauss
         corr, logvar, _ = predict_squares(net_input, squares, squares.fits, loaded.model,
                                           config, device)
-        patch_cells.append(EpochCells.build(squares.take(clean.uni.values, np.nan), corr,
+        patch_cells.append(EpochCells.build(squares.take(clean.values, np.nan), corr,
                                             logvar, config.max_correction))
         d_corr, d_logvar = predict_dense(Raster(net_input, grid), loaded.model, config, device)
-        dense = DenseEpoch(clean.uni, uni.count > 0, d_corr, d_logvar)
+        dense = DenseEpoch(clean, uni.count > 0, d_corr, d_logvar)
         dense_epochs.append(dense)
         counts.append((squares.take(uni.count, 0) > 0).sum(axis=1))
         max_diff.append(np.abs(squares.take(d_corr.values, np.nan) - corr))

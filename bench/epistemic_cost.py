@@ -1,11 +1,11 @@
-"""What the test-time rotations cost: a U-Net run with ``--epistemic tta`` against one pass.
+"""What the test-time frames cost: U-Net runs with ``--epistemic tta4`` and ``tta`` against one pass.
 
 Usage: python bench/epistemic_cost.py [--size 150] [--density 400] [--seed 6000000]
 
 Writes one synthetic scene (a ``size`` m square region, LAS), runs the
-engine on it with ``epistemic="none"`` and ``"tta"`` in the same process,
-and prints the time of each stage and the ratio of the totals (the goal is
-at most 3×: issue 16).
+engine on it with ``epistemic="none"``, ``"tta4"`` and ``"tta"`` in the same
+process, and prints the time of each stage and the ratios of the totals to
+the one pass (the goal is at most 3×: issue 16).
 """
 
 import argparse
@@ -33,7 +33,7 @@ def main() -> None:
         spec = SceneSpec.random(args.seed, size=args.size, margin=12.0, density=args.density)
         paths = write_scene(Path(tmp), spec, compress=False)
         totals = {}
-        for mode in ("none", "tta"):
+        for mode in ("none", "tta4", "tta"):
             t0 = time.perf_counter()
             result = pipeline.run(paths["epoch1"], paths["epoch2"], paths["region"],
                                   PipelineConfig(epistemic=mode))
@@ -43,8 +43,9 @@ def main() -> None:
             print(f"{mode}: total {totals[mode]:.1f} s; " + ", ".join(
                 f"{s} {v:.1f} s" for s, v in stages.items()) +
                 f"; {len(result.displacement.nodes)} nodes", flush=True)
-    print(f"tta / none: {totals['tta'] / totals['none']:.2f}x "
-          f"({args.size:g} m region, {args.density:g} points/m², seed {args.seed})")
+    for mode in ("tta4", "tta"):
+        print(f"{mode} / none: {totals[mode] / totals['none']:.2f}x "
+              f"({args.size:g} m region, {args.density:g} points/m², seed {args.seed})")
 
 
 if __name__ == "__main__":

@@ -123,6 +123,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
+from core.config import is_count, is_number
 from core.errors import EmptyDataError, ParameterError
 from core.points import checked_points
 from core.progress import Progress
@@ -178,21 +179,15 @@ class ATINParams:
     def __post_init__(self) -> None:
         for name in ("cell", "max_distance"):
             value = getattr(self, name)
-            if not (_is_number(value) and math.isfinite(value) and value > 0):
+            if not (is_number(value) and math.isfinite(value) and value > 0):
                 raise ParameterError(f"{name} must be a finite positive number of metres, "
                                      f"got {value!r}")
-        if not (_is_number(self.max_angle_deg) and 0 < self.max_angle_deg < 90):
+        if not (is_number(self.max_angle_deg) and 0 < self.max_angle_deg < 90):
             raise ParameterError(
                 f"max_angle_deg must be a number of degrees in (0, 90), got {self.max_angle_deg!r}")
-        if not (isinstance(self.max_iterations, int) and not isinstance(self.max_iterations, bool)
-                and self.max_iterations > 0):
+        if not (is_count(self.max_iterations) and self.max_iterations > 0):
             raise ParameterError(
                 f"max_iterations must be a positive integer, got {self.max_iterations!r}")
-
-
-def _is_number(value: object) -> bool:
-    """True for an int or float that is not a bool."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def atin_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: ATINParams | None = None,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.config import is_number
 from core.errors import EmptyDataError, ParameterError
 
 #: Share of cells whose error a calibrated ``1.96 u`` should cover.
@@ -48,7 +49,7 @@ def scale_of(training: dict, epistemic: str) -> float:
     """The checkpoint's calibration factor for ``epistemic`` (1 when it records none)."""
     entry = (training or {}).get("calibration", {}).get(epistemic, {})
     scale = entry.get("u_scale", 1.0) if isinstance(entry, dict) else 1.0
-    if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
+    if not (is_number(scale) and np.isfinite(scale) and scale > 0):
         raise ParameterError(
             f"the checkpoint's calibration for {epistemic!r} has u_scale {scale!r}; "
             "expected a positive number")

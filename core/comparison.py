@@ -18,9 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from core import evaluation, pipeline
-from core.config import PipelineConfig
+from core.config import FILTER_METHODS, PipelineConfig
+from core.correction import unet_step
 from core.displacement import Displacement, rethreshold
 from core.errors import ParameterError
+from core.inference import load_model
 from core.progress import CancelCheck, Progress, ProgressCallback
 
 log = logging.getLogger(__name__)
@@ -59,6 +61,8 @@ class VariantSpec:
 def default_variants(methods=("none", "unet", "smrf", "csf", "atin"),
                      postfilter: bool = False) -> list[VariantSpec]:
     """The paper's parameter sweeps for ``methods``; with ``postfilter`` each also with IQR."""
+    from core.ground_filters import FILTERS
+
     out = []
     for method in methods:
         if method == "none":
@@ -66,15 +70,15 @@ def default_variants(methods=("none", "unet", "smrf", "csf", "atin"),
         elif method == "unet":
             out += [VariantSpec("unet", f"U-Net, ulim = {round(u * 100)} cm", u) for u in ULIMS]
         elif method == "smrf":
-            cls = pipeline.filter_parts("smrf")[0].__class__
+            cls = FILTERS["smrf"].params
             out += [VariantSpec("smrf", f"SMRF, st = {s:g}", replace(cls(), slope=s))
                     for s in SMRF_SLOPES]
         elif method == "csf":
-            cls = pipeline.filter_parts("csf")[0].__class__
+            cls = FILTERS["csf"].params
             out += [VariantSpec("csf", f"CSF, rig = {r}", replace(cls(), rigidness=r))
                     for r in CSF_RIGIDNESS]
         elif method == "atin":
-            cls = pipeline.filter_parts("atin")[0].__class__
+            cls = FILTERS["atin"].params
             out += [VariantSpec("atin", f"ATIN, ma = {a:g} deg, md = {round(d * 100)} cm",
                                 replace(cls(), max_angle_deg=a, max_distance=d))
                     for a in ATIN_ANGLES for d in ATIN_DISTANCES]
@@ -155,41 +159,33 @@ def compare(epoch1, epoch2, region, reference: str, variants: list[VariantSpec],
     prog = Progress.of(progress, cancelled)
     timer = pipeline.Timer()
     methods = {v.method for v in variants}
-    contexts = [pipeline.filter_margin(config, v.params) for v in variants if v.method in pipeline.FILTERS]
+    contexts = [pipeline.filter_margin(config, v.params) for v in variants
+                if v.method in FILTER_METHODS]
     checked = pipeline.check_inputs(epoch1, epoch2, region, replace(config, method="none"),
                                     crs=crs, region_crs=region_crs,
                                     margin=max(contexts, default=config.margin))
     loaded = device = None
     if "unet" in methods:
-        loaded, device = pipeline.load_model(model, config)
-    nodes = checked[3]
-    ref = evaluation.load_reference(reference, nodes, checked[1].crs)
+        loaded, device = load_model(model, config)
+    nodes = checked.nodes
+    ref = evaluation.load_reference(reference, nodes, checked.epochs.crs)
     prep = pipeline.prepare(checked, config, collect="all", progress=prog.sub(0.0, 0.3),
                             timer=timer)
-    owner = prep.squares.owner()
     results: dict[str, Displacement] = {}
-
-    def square_points(x, y, z, mask):
-        from core.gridding import UniAccumulator
-
-        who = pipeline.owners_of(owner, UniAccumulator(prep.grid).cell_index(x[mask], y[mask]))
-        keep = who >= 0
-        return who[keep], z[mask][keep]
-
-    all_points = [square_points(x, y, z, np.ones(x.size, dtype=bool)) for x, y, z in prep.points]
+    all_points = [prep.square_points(x, y, z) for x, y, z in prep.points]
     for v in variants:
         if v.method == "none" and not v.postfilter:
             results[v.label] = pipeline.baseline_displacement(prep.nodes, *prep.cells,
                                                               *all_points, config)
     if "unet" in methods:
         first = next(v for v in variants if v.method == "unet")
-        unet = pipeline.unet_step(prep, replace(config, method="unet", ulim=first.params),
+        unet = unet_step(prep, replace(config, method="unet", ulim=first.params),
                                   loaded, device, prog.sub(0.3, 0.5), timer)
         for v in variants:
             if v.method == "unet" and not v.postfilter:
                 results[v.label] = rethreshold(unet, v.params)
 
-    jobs = [(v, i) for v in variants if v.method in pipeline.FILTERS and not v.postfilter
+    jobs = [(v, i) for v in variants if v.method in FILTER_METHODS and not v.postfilter
             for i in (0, 1)]
     masks: dict[tuple[str, int], np.ndarray] = {}
     done_share = prog.sub(0.5, 0.95)
@@ -217,8 +213,8 @@ def compare(epoch1, epoch2, region, reference: str, variants: list[VariantSpec],
                 done_share.step(len(masks) / len(jobs),
                                 f"ground filters: {len(masks)} of {len(jobs)} runs ({v.label})")
         for v in variants:
-            if v.method in pipeline.FILTERS and not v.postfilter:
-                pts = [square_points(*prep.points[i], masks[v.label, i]) for i in (0, 1)]
+            if v.method in FILTER_METHODS and not v.postfilter:
+                pts = [prep.square_points(*prep.points[i], masks[v.label, i]) for i in (0, 1)]
                 results[v.label] = pipeline.baseline_displacement(prep.nodes, *prep.cells, *pts,
                                                                   config, v.method)
     for v in variants:

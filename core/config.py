@@ -14,12 +14,28 @@ from dataclasses import asdict, dataclass, field, fields
 from core.errors import ParameterError
 
 #: Methods that :func:`core.pipeline.run` knows.
-METHODS = ("unet", "none", "smrf", "csf", "atin")
+def is_number(value) -> bool:
+    """A real number as a parameter value: an int or a float, never a bool.
+
+    Python counts ``True`` as the integer 1; a flag where a number belongs is
+    a mistake to report, not a value of 1.
+    """
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def is_count(value) -> bool:
+    """A whole number as a parameter value: an int, never a bool."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+#: The ground filters of the paper's comparison (:mod:`core.ground_filters`).
+FILTER_METHODS = ("smrf", "csf", "atin")
+METHODS = ("unet", "none", *FILTER_METHODS)
 #: Arithmetic choices of network inference.
 PRECISIONS = ("fp32", "bf16", "fp16")
 #: Estimates of the network's epistemic uncertainty: none, or the spread of its
 #: corrections over the 8 exact grid rotations and reflections of each patch.
-EPISTEMIC = ("none", "tta")
+EPISTEMIC = ("none", "tta4", "tta")
 
 
 @dataclass(frozen=True)
@@ -74,7 +90,8 @@ class PipelineConfig:
         ``"tta"``: every patch also goes through the network in the 8 grid
         rotations and reflections; the correction is their mean, and the
         variance of the 8 corrections adds to the predicted one, so that
-        ``u² = mean σ² + var(correction)``. ``"none"``: one pass, ``u = σ``
+        ``u² = mean σ² + var(correction)``. ``"tta4"``: the same with the 4
+        rotations only (half the inference). ``"none"``: one pass, ``u = σ``
         (the paper's Equation 8).
     """
 
@@ -103,12 +120,12 @@ class PipelineConfig:
                     "gauss_sigma_cells", "ulim", "max_correction", "node_spacing")
         for name in positive:
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if not (is_number(value) and math.isfinite(value) and value > 0):
                 raise ParameterError(f"{name} must be a positive number, got {value!r}")
         for name in ("gauss_size_cells", "patch_cells", "output_cells", "batch_size",
                      "chunk_points"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value > 0):
+            if not (is_count(value) and value > 0):
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
         if self.gauss_size_cells % 2 != 1:
             raise ParameterError(

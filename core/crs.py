@@ -18,10 +18,11 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from pyproj import CRS
+from pyproj import CRS, Transformer
 from pyproj.crs import CompoundCRS
 from pyproj.database import get_units_map
 from pyproj.exceptions import CRSError as PyprojCRSError
+from pyproj.exceptions import ProjError
 
 from core.errors import CRSError
 
@@ -195,6 +196,45 @@ def same_horizontal(a: CRS, b: CRS) -> bool:
         return True
     code = epsg_code(a)
     return code is not None and code == epsg_code(b)
+
+
+def transformer(source: CRS, target: CRS, what: str,
+                tolerance: float | None = None) -> Transformer | None:
+    """The X/Y transformer (easting, northing) from ``source`` to ``target``.
+
+    The one factory of the engine: ``None`` when :func:`same_horizontal` says
+    nothing needs transforming, PROJ's best transformation otherwise.
+
+    Parameters
+    ----------
+    source, target : pyproj.CRS
+    what : str
+        Names the data in messages (a file, "the region").
+    tolerance : float, optional
+        Accuracy in metres the transformation must reach (a reference the
+        network learns from must be exact to about a cell); ``None`` accepts
+        whatever PROJ offers.
+
+    Raises
+    ------
+    CRSError
+        PROJ knows no transformation, or none accurate to ``tolerance``.
+    """
+    if same_horizontal(source, target):
+        return None
+    try:
+        found = Transformer.from_crs(source, target, always_xy=True)
+    except ProjError as exc:
+        raise CRSError(f"{what}: cannot reproject from {describe(source)} to "
+                       f"{describe(target)}: {exc}") from None
+    if tolerance is not None and not 0 <= found.accuracy <= tolerance:
+        accuracy = ("of unknown accuracy" if found.accuracy < 0
+                    else f"accurate to {found.accuracy:g} m")
+        raise CRSError(
+            f"{what} is in {describe(source)}, the UAV epoch in {describe(target)}; the best "
+            f"transformation PROJ knows here is {accuracy}, not the {tolerance:g} m the targets "
+            "need; reproject it with a precise transformation first")
+    return found
 
 
 def epsg_code(crs: CRS) -> int | None:

@@ -69,6 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.config import is_count, is_number
 from core.errors import EngineError, ParameterError
 from core.points import checked_points
 from core.progress import Progress
@@ -144,12 +145,11 @@ class CSFParams:
     def __post_init__(self) -> None:
         for name in ("cloth_resolution", "class_threshold", "time_step", "max_nodes_per_point"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool)
-                    and math.isfinite(value) and value > 0):
+            if not (is_number(value) and math.isfinite(value) and value > 0):
                 raise ParameterError(f"{name} must be a finite positive number, got {value!r}")
         for name in ("iterations", "max_cloth_nodes"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+            if not (is_count(value) and value > 0):
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
         if not isinstance(self.slope_smooth, bool):
             raise ParameterError(f"slope_smooth must be true or false, got {self.slope_smooth!r}")
@@ -280,7 +280,10 @@ def _run_in_worker(points: np.ndarray, params: CSFParams, progress: Progress) ->
     # The folder holding the ``core`` package, so that the worker imports
     # this very engine whatever its working directory.
     root = str(Path(__file__).resolve().parent.parent)
-    env = {**os.environ,
+    # One OpenMP thread: the package's parallel cloth update races, so its ground
+    # points changed with the thread count and from run to run (0.5 % of a cloud's
+    # points between 1 and 2 threads); single-threaded it is also no slower here.
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))}
     with tempfile.TemporaryDirectory(prefix="subsidence-csf-") as folder:
         work = Path(folder)

@@ -13,7 +13,7 @@ import io
 from dataclasses import dataclass
 from pathlib import Path
 
-from core.errors import InputFileError, MissingFileError
+from core.errors import InputContentError, InputFileError, MissingFileError
 
 
 @dataclass(frozen=True)
@@ -49,15 +49,19 @@ def read_csv_table(path: str | Path, what: str) -> CsvTable:
     MissingFileError
         The file does not exist.
     InputFileError
-        It cannot be read or decoded, is not valid CSV, is empty, or a row's
-        field count differs from the header's.
+        It cannot be read.
+    InputContentError
+        It is not UTF-8 text or not valid CSV, is empty, or a row's field
+        count differs from the header's.
     """
     path = Path(path)
     if not path.exists():
         raise MissingFileError(f"{path}: {what} does not exist")
     try:
         text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
+        raise InputContentError(f"{path}: {what} is not UTF-8 text ({exc})") from None
+    except OSError as exc:
         raise InputFileError(f"{path}: cannot read {what} ({exc})") from None
     reader = csv.reader(io.StringIO(text))
     rows = []
@@ -66,13 +70,13 @@ def read_csv_table(path: str | Path, what: str) -> CsvTable:
             if any(f.strip() for f in fields):
                 rows.append((reader.line_num, fields))
     except csv.Error as exc:
-        raise InputFileError(f"{path}: line {reader.line_num}: {what} is not valid CSV "
+        raise InputContentError(f"{path}: line {reader.line_num}: {what} is not valid CSV "
                              f"({exc})") from None
     if not rows:
-        raise InputFileError(f"{path}: {what} is empty; expected a header row")
+        raise InputContentError(f"{path}: {what} is empty; expected a header row")
     header = [h.strip().lower() for h in rows[0][1]]
     for line, fields in rows[1:]:
         if len(fields) != len(header):
-            raise InputFileError(f"{path}: line {line}: {len(fields)} fields in {what}, the "
+            raise InputContentError(f"{path}: line {line}: {len(fields)} fields in {what}, the "
                                  f"header has {len(header)}")
     return CsvTable(rows[0][0], header, rows[1:])

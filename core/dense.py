@@ -50,9 +50,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.config import PipelineConfig
+from core.config import PipelineConfig, is_count, is_number
 from core.displacement import (Displacement, EpochCells, check_ulim, median_of_passing,
-                               unet_displacement)
+                               too_sparse, unet_displacement)
 from core.errors import ParameterError
 from core.grid import GridSpec, Raster
 from core.inference import autocast
@@ -228,7 +228,7 @@ def dense_plan(grid: GridSpec, config: PipelineConfig, depth: int = 4,
     period = 2 ** depth
     shrink = config.patch_cells - output_size(config.patch_cells, depth)
     smallest_step = shrink + period + (config.patch_cells - shrink) % period
-    if isinstance(max_cells, bool) or not isinstance(max_cells, int) \
+    if not is_count(max_cells) \
             or max_cells < smallest_step ** 2:
         raise ParameterError(
             f"max_cells must be an integer of at least {smallest_step}² = {smallest_step ** 2} "
@@ -440,7 +440,7 @@ def dense_displacement(epoch1: DenseEpoch, epoch2: DenseEpoch, resolution: float
     if epoch2.uni.grid != grid:
         raise ParameterError(f"the epochs' dense rasters lie on different grids: {grid} and "
                              f"{epoch2.uni.grid}")
-    number = isinstance(resolution, (int, float)) and not isinstance(resolution, bool)
+    number = is_number(resolution)
     ratio = resolution / grid.res if number else math.nan
     f = round(ratio) if math.isfinite(ratio) else 0
     if f < 1 or abs(ratio - f) > 1e-9 * f or resolution < config.square_size * (1 - 1e-9):
@@ -452,7 +452,6 @@ def dense_displacement(epoch1: DenseEpoch, epoch2: DenseEpoch, resolution: float
     top = grid.row0 - (blocks.row0 + 1) * f + 1
     left = blocks.col0 * f - grid.col0
     cells = f * f
-    limit = config.max_empty_fraction * cells
     z = np.full((2, blocks.nrows, blocks.ncols), np.nan)
     strip = max(1, _MEDIAN_CELLS // (blocks.ncols * cells))
     for r0 in range(0, blocks.nrows, strip):
@@ -461,7 +460,7 @@ def dense_displacement(epoch1: DenseEpoch, epoch2: DenseEpoch, resolution: float
         ok = _blocks_of(predicted, *at).all(axis=1)
         medians = []
         for epoch in (epoch1, epoch2):
-            sparse = cells - _blocks_of(epoch.observed, *at).sum(axis=1) >= limit
+            sparse = too_sparse(_blocks_of(epoch.observed, *at).sum(axis=1), cells, config)
             e = EpochCells.build(_blocks_of(epoch.uni.values, *at),
                                  _blocks_of(epoch.correction.values, *at),
                                  _blocks_of(epoch.log_variance.values, *at),

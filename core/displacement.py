@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.config import PipelineConfig
+from core.config import PipelineConfig, is_number
 from core.errors import ParameterError
 from core.nodes import NodeGrid
 
@@ -292,12 +292,22 @@ class Displacement:
         return {"nodes": len(self.nodes), **{str(w): int(c) for w, c in zip(words, counts)}}
 
 
+def too_sparse(cells, total: int, config: PipelineConfig):
+    """The paper's 50 % rule: ``max_empty_fraction`` or more of ``total`` cells are empty.
+
+    ``cells`` counts the cells with data (an array, or one count); a node
+    whose square is too sparse in either epoch is not determined (2.1.4), and
+    the same rule holds dense mode's blocks.
+    """
+    return (total - cells) >= config.max_empty_fraction * total
+
+
 def node_status(cells1: np.ndarray, cells2: np.ndarray, used1: np.ndarray, used2: np.ndarray,
                 config: PipelineConfig) -> np.ndarray:
     """Status word of each node from its observed and used cell counts."""
     cells_per_square = config.output_cells ** 2
-    limit = config.max_empty_fraction * cells_per_square
-    sparse = ((cells_per_square - cells1) >= limit) | ((cells_per_square - cells2) >= limit)
+    sparse = too_sparse(cells1, cells_per_square, config) | too_sparse(cells2, cells_per_square,
+                                                                        config)
     status = np.full(cells1.shape, STATUS_OK, dtype="<U12")
     status[(used1 == 0) | (used2 == 0)] = STATUS_UNCERTAIN
     status[sparse] = STATUS_SPARSE
@@ -318,7 +328,7 @@ def _finish(nodes: NodeGrid, method: str, ulim: float | None, z1, z2, u1, u2, ce
 
 def check_ulim(ulim: float) -> float:
     """Validate an uncertainty limit (metres, strictly positive)."""
-    if not (isinstance(ulim, (int, float)) and np.isfinite(ulim) and ulim > 0):
+    if not (is_number(ulim) and np.isfinite(ulim) and ulim > 0):
         raise ParameterError(f"ulim must be a positive number of metres, got {ulim!r}")
     return float(ulim)
 

@@ -23,6 +23,10 @@ class MissingFileError(InputFileError, FileNotFoundError):
     """An input file does not exist."""
 
 
+class InputContentError(SubsidenceError, ValueError):
+    """An input file was read, but what it holds is malformed (CSV, record, saved session)."""
+
+
 class PointCloudFormatError(SubsidenceError, ValueError):
     """A file is not a readable LAS/LAZ cloud (bad header, truncation, codec failure)."""
 

@@ -34,11 +34,12 @@ from pyproj import CRS
 from pyproj.exceptions import CRSError as PyprojCRSError
 
 from core import figures
+from core.config import is_number
 from core.crs import describe, same_horizontal, split_crs
 from core.displacement import STATUS_OK
 from core.csvtable import read_csv_table
-from core.errors import (CRSError, EmptyDataError, InputFileError, MissingFileError,
-                         ParameterError)
+from core.errors import (CRSError, EmptyDataError, InputContentError, InputFileError,
+                         MissingFileError, ParameterError)
 from core.export import CSV_NAME, RECORD_NAME, write_atomically, write_record
 from core.grid import open_raster_file
 from core.nodes import NodeGrid
@@ -103,14 +104,14 @@ class EvaluationConfig:
 
     def __post_init__(self) -> None:
         edges = tuple(self.class_edges)
-        if not edges or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+        if not edges or not all(is_number(v) and math.isfinite(v) and v > 0
                                 for v in edges):
             raise ParameterError(
                 f"class_edges must be one or more positive numbers of metres, got {edges!r}")
         if any(b <= a for a, b in zip(edges, edges[1:])):
             raise ParameterError(f"class_edges must increase strictly, got {edges!r}")
         limit = self.outlier_limit
-        if not (isinstance(limit, (int, float)) and math.isfinite(limit) and limit > 0):
+        if not (is_number(limit) and math.isfinite(limit) and limit > 0):
             raise ParameterError(
                 f"outlier_limit must be a positive number of metres, got {limit!r}")
         object.__setattr__(self, "class_edges", tuple(float(v) for v in edges))
@@ -149,15 +150,15 @@ def _floats(values: list[str], path: Path, column: str) -> np.ndarray:
         except ValueError:
             v = math.inf
         if math.isinf(v):
-            raise InputFileError(
+            raise InputContentError(
                 f"{path}: row {i + 2}, column {column}: expected a finite number, got {text!r}")
         out[i] = v
     return out
 
 
-def _missing_columns(path: Path, what: str, header: list[str], need: str) -> InputFileError:
+def _missing_columns(path: Path, what: str, header: list[str], need: str) -> InputContentError:
     found = ", ".join(header) if header else "none"
-    return InputFileError(f"{path}: {what} needs columns {need}; found: {found}")
+    return InputContentError(f"{path}: {what} needs columns {need}; found: {found}")
 
 
 # --------------------------------------------------------------------------- stored results
@@ -217,10 +218,12 @@ def _read_run_record(path: Path) -> dict:
                                "that `subsidence run` writes beside the CSV")
     try:
         record = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except OSError as exc:
         raise InputFileError(f"{path}: cannot read run record ({exc})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputContentError(f"{path}: the run record is not valid JSON ({exc})") from None
     if not isinstance(record, dict) or not isinstance(record.get("parameters"), dict):
-        raise InputFileError(f"{path}: run record has no 'parameters' object")
+        raise InputContentError(f"{path}: run record has no 'parameters' object")
     return record
 
 
@@ -245,7 +248,9 @@ def read_result(result_dir: str | Path) -> NodeResult:
     MissingFileError
         The folder, its CSV or its run record does not exist.
     InputFileError
-        Either file is unreadable, lacks columns or disagrees with the other.
+        Either file is unreadable.
+    InputContentError
+        A file lacks columns, holds a bad value or disagrees with the other.
     CRSError
         The record's CRS cannot be interpreted.
     """
@@ -261,7 +266,7 @@ def read_result(result_dir: str | Path) -> NodeResult:
         method = str(params["method"])
         ulim = float(params["ulim"]) if method == "unet" else None
     except (KeyError, TypeError, ValueError, IndexError) as exc:
-        raise InputFileError(f"{record_path}: run record parameters lack node_spacing, "
+        raise InputContentError(f"{record_path}: run record parameters lack node_spacing, "
                              f"node_origin, method or ulim ({exc!r})") from None
     wkt = (record.get("crs") or {}).get("working")
     try:
@@ -280,7 +285,7 @@ def read_result(result_dir: str | Path) -> NodeResult:
         raise EmptyDataError(f"{csv_path}: the displacement CSV holds no nodes")
     bad = next((i for i in ids if not _is_node_id(i)), None)
     if bad is not None:
-        raise InputFileError(f"{csv_path}: node_id {bad!r} is not of the form IX_IY")
+        raise InputContentError(f"{csv_path}: node_id {bad!r} is not of the form IX_IY")
     ix, iy = np.array([i.split("_") for i in ids], dtype=np.int64).T
     nodes = NodeGrid(ix, iy, spacing, origin, crs)
     x = _floats(_column(header, rows, "x"), csv_path, "x")
@@ -289,7 +294,7 @@ def read_result(result_dir: str | Path) -> NodeResult:
             & (np.abs(y - nodes.y) <= POSITION_TOLERANCE_M))
     if off.any():
         k = int(np.flatnonzero(off)[0])
-        raise InputFileError(
+        raise InputContentError(
             f"{csv_path}: node {ids[k]} is at ({x[k]}, {y[k]}), but run.json's lattice "
             f"(spacing {spacing}, origin {origin}) puts it at ({nodes.x[k]}, {nodes.y[k]})")
     dz = _floats(_column(header, rows, "dz_m"), csv_path, "dz_m")
@@ -369,8 +374,10 @@ def reference_from_csv(path: str | Path, nodes: NodeGrid,
     Raises
     ------
     MissingFileError, InputFileError
-        Missing, unreadable file, missing columns (the message lists the
-        columns found), a non-numeric value, or two rows for one node.
+        Missing or unreadable file.
+    InputContentError
+        Missing columns (the message lists the columns found), a non-numeric
+        value, or two rows for one node.
     """
     path = Path(path)
     what = "reference CSV"
@@ -390,7 +397,7 @@ def reference_from_csv(path: str | Path, nodes: NodeGrid,
         y = _floats(_column(header, rows, "y"), path, "y")
         if np.isnan(x).any() or np.isnan(y).any():
             k = int(np.flatnonzero(np.isnan(x) | np.isnan(y))[0])
-            raise InputFileError(f"{path}: row {k + 2} has no x or y")
+            raise InputContentError(f"{path}: row {k + 2} has no x or y")
         s, (ox, oy) = nodes.spacing, nodes.origin
         ix, iy = np.rint((x - ox) / s).astype(np.int64), np.rint((y - oy) / s).astype(np.int64)
         on_lattice = (np.abs(x - (ox + ix * s)) <= tolerance) \
@@ -405,7 +412,7 @@ def reference_from_csv(path: str | Path, nodes: NodeGrid,
     if (counts > 1).any():
         node = taken[counts > 1][0]
         rows_of = np.flatnonzero(target == node) + 2
-        raise InputFileError(
+        raise InputContentError(
             f"{path}: rows {', '.join(map(str, rows_of[:3]))} all give node "
             f"{nodes.ids[node]}; expected one reference value per node")
     dz = np.full(len(nodes), np.nan)

@@ -58,28 +58,39 @@ def _fmt(values: np.ndarray, decimals: int) -> list[str]:
 
 
 def uncertainty_kind(result: Displacement) -> str:
-    """What ``u1_m``/``u2_m`` are: ``aleatoric+tta``, ``aleatoric``, or ``""`` for methods without."""
+    """What ``u1_m``/``u2_m`` are: ``aleatoric+tta`` (or ``+tta4``), ``aleatoric``, or ``""``.
+
+    The empty string is for methods without an uncertainty.
+    """
     if result.predictions is None:
         return ""
-    return "aleatoric+tta" if result.config.epistemic == "tta" else "aleatoric"
+    mode = result.config.epistemic
+    return "aleatoric" if mode == "none" else f"aleatoric+{mode}"
 
 
-def write_csv(path: Path, result: Displacement) -> None:
+def write_csv(path: Path, result: Displacement,
+              extra_columns: dict[str, list[str]] | None = None) -> None:
     """Write one row per node (metres, ``.`` decimals, empty fields when undetermined).
 
-    The last column says which uncertainty ``u1_m``/``u2_m`` carry (see
-    :func:`uncertainty_kind`).
+    The last of :data:`CSV_COLUMNS` says which uncertainty ``u1_m``/``u2_m``
+    carry (see :func:`uncertainty_kind`); ``extra_columns`` (name → one text
+    per node, e.g. a reference's errors) follow it.
     """
     nodes = result.nodes
+    extra = dict(extra_columns or {})
+    for name, values in extra.items():
+        if name in CSV_COLUMNS or len(values) != len(nodes):
+            raise ValueError(f"extra column {name!r} clashes with a column or does not have "
+                             f"one value per node ({len(values)} for {len(nodes)})")
     columns = [nodes.ids.tolist(), _fmt(nodes.x, 3), _fmt(nodes.y, 3),
                _fmt(result.z1, 4), _fmt(result.z2, 4), _fmt(result.dz, 4),
                _fmt(result.u1, 4), _fmt(result.u2, 4),
                result.cells1.tolist(), result.cells2.tolist(),
                result.used1.tolist(), result.used2.tolist(), result.status.tolist(),
-               [uncertainty_kind(result)] * len(nodes)]
+               [uncertainty_kind(result)] * len(nodes), *extra.values()]
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(CSV_COLUMNS)
+    writer.writerow((*CSV_COLUMNS, *extra))
     writer.writerows(zip(*columns))
     Path(path).write_text(buf.getvalue(), encoding="utf-8")
 
@@ -209,13 +220,15 @@ def write_atomically(out_dir: Path, writers: dict[str, Callable[[Path], None]],
 
 
 def write_outputs(out_dir: Path, result: Displacement, crs: CRS | None, record: dict,
-                  overwrite: bool = False, dense: Raster | None = None) -> list[Path]:
+                  overwrite: bool = False, dense: Raster | None = None,
+                  extra_columns: dict[str, list[str]] | None = None) -> list[Path]:
     """Write ``displacement.csv``, ``displacement.tif`` and ``run.json`` atomically.
 
-    A dense-mode ``dz`` raster, if given, goes to :data:`DENSE_TIFF_NAME` in the same group.
+    A dense-mode ``dz`` raster, if given, goes to :data:`DENSE_TIFF_NAME` in the same group;
+    ``extra_columns`` are added to the CSV (see :func:`write_csv`).
     """
     writers = {
-        CSV_NAME: lambda p: write_csv(p, result),
+        CSV_NAME: lambda p: write_csv(p, result, extra_columns),
         TIFF_NAME: lambda p: write_geotiff(p, result, crs),
     }
     if dense is not None:

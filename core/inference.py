@@ -7,7 +7,8 @@ Patches are cut and run in bounded batches, so memory does not grow with the
 number of nodes.
 
 With ``config.epistemic == "tta"`` each patch also runs in the 8 exact grid
-rotations and reflections (the network was trained on all of them). Where
+rotations and reflections (the network was trained on all of them); with
+``"tta4"`` in the 4 rotations. Where
 the network knows the ground the 8 answers agree; where it is guessing they
 scatter, and their variance is the epistemic part of the uncertainty. The
 mixture of the 8 Gaussians gives the returned values: the mean correction
@@ -16,12 +17,38 @@ and ``ln`` of the mean ``σ²``; the variance of the corrections comes apart.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+import core
 from core.config import PipelineConfig
-from core.errors import ParameterError
+from core.errors import ModelError, ParameterError
 from core.nodes import NodeSquares
 from core.progress import Progress
+
+
+#: Where the shipped default network lives (``resources/`` beside the packages).
+DEFAULT_MODEL = Path(core.__file__).resolve().parent.parent / "resources" / "model" / "default.pt"
+
+
+def load_model(path: Path | None, config: PipelineConfig):
+    """Load a U-Net checkpoint (the shipped default when ``path`` is None) for ``config``."""
+    from core import network
+
+    path = DEFAULT_MODEL if path is None else Path(path)
+    if not path.exists():
+        if path == DEFAULT_MODEL:
+            raise ModelError(
+                f"no default model at {path}; pass --model PATH or use --method none")
+        raise ModelError(f"{path}: model checkpoint does not exist")
+    device = network.select_device(config.device)
+    loaded = network.load_checkpoint(path, device=device,
+                                     expect=network.expected_convention(config))
+    # channels_last lets oneDNN pick its fastest convolution kernels.
+    loaded.model.to(memory_format=network.torch.channels_last)
+    return loaded, device
+
 
 
 def autocast(device, precision: str):
@@ -42,9 +69,13 @@ def padded_batch(size: int, batch_size: int) -> int:
     return min(1 << max(size - 1, 0).bit_length(), max(batch_size, size))
 
 
+#: The dihedral frames (0: as is; 1-3 rotations; 4-7 their reflections) of each mode.
+FRAMES = {"none": (0,), "tta4": (0, 1, 2, 3), "tta": tuple(range(8))}
+
+
 def frames(epistemic: str) -> tuple[int, ...]:
-    """The dihedral frames (0: as is) each patch goes through for ``epistemic``."""
-    return tuple(range(8)) if epistemic == "tta" else (0,)
+    """The dihedral frames each patch goes through for ``epistemic``."""
+    return FRAMES[epistemic]
 
 
 def _dihedral(t, k: int, inverse: bool = False):

@@ -60,7 +60,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from core.config import PipelineConfig
+from core.config import PipelineConfig, is_count, is_number
 from core.errors import ModelError, OutputError, ParameterError
 
 __all__ = [
@@ -117,7 +117,7 @@ def _output_or_none(n: int, depth: int) -> int | None:
 
 
 def _check_depth(depth: int) -> None:
-    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
+    if not is_count(depth) or depth < 1:
         raise ParameterError(f"depth must be a positive integer, got {depth!r}")
 
 
@@ -158,7 +158,7 @@ def output_size(n: int, depth: int = 4) -> int:
         valid sides.
     """
     _check_depth(depth)
-    if isinstance(n, bool) or not isinstance(n, int):
+    if not is_count(n):
         raise ParameterError(f"input size must be an integer, got {n!r}")
     out = _output_or_none(n, depth)
     if out is None:
@@ -195,7 +195,7 @@ def input_size(out: int, depth: int = 4) -> int:
         the message names the nearest possible outputs.
     """
     _check_depth(depth)
-    if isinstance(out, bool) or not isinstance(out, int) or out < 1:
+    if not is_count(out) or out < 1:
         raise ParameterError(f"output size must be a positive integer, got {out!r}")
     shrink = 2 * _CONV_SHRINK * (3 * 2 ** depth - 2)
     n = out + shrink
@@ -309,11 +309,10 @@ class UNet(nn.Module):
         super().__init__()
         for name, value in (("base_width", base_width), ("in_channels", in_channels),
                             ("out_channels", out_channels)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if not is_count(value) or value < 1:
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
         _check_depth(depth)
-        if not (isinstance(dropout, (int, float)) and not isinstance(dropout, bool)
-                and 0 <= dropout < 1):
+        if not (is_number(dropout) and 0 <= dropout < 1):
             raise ParameterError(f"dropout must be a probability in [0, 1), got {dropout!r}")
         self.base_width = base_width
         self.depth = depth

@@ -16,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import shapely
-from pyproj import CRS, Transformer
+from pyproj import CRS
 from pyproj.exceptions import CRSError as PyprojCRSError
 from shapely.geometry.base import BaseGeometry
 
+from core.crs import transformer
 from core.config import PipelineConfig
 from core.errors import CRSError, MissingFileError, ParameterError, RegionError
 from core.grid import GridSpec
@@ -201,11 +202,11 @@ def read_region(source: str | Path, target_crs: CRS | None,
         msg = f"{label}: polygon carries no CRS and its coordinates look like lon/lat; read as EPSG:4326"
         warnings.append(msg)
         log.warning(msg)
-    if crs is not None and target_crs is not None and not crs.equals(target_crs,
-                                                                      ignore_axis_order=True):
-        transformer = Transformer.from_crs(crs, target_crs, always_xy=True)
+    to_target = (transformer(crs, target_crs, label)
+                 if crs is not None and target_crs is not None else None)
+    if to_target is not None:
         geom = shapely.transform(geom, lambda xy: np.column_stack(
-            transformer.transform(xy[:, 0], xy[:, 1])))
+            to_target.transform(xy[:, 0], xy[:, 1])))
         if not np.all(np.isfinite(geom.bounds)):
             raise CRSError(f"{label}: the polygon cannot be transformed from "
                            f"{crs.to_string()} to {target_crs.to_string()}")

@@ -8,9 +8,9 @@ work, so bad input fails in well under a second.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
-import os
 import platform
 import tempfile
 import time
@@ -22,24 +22,23 @@ import numpy as np
 from pyproj import CRS
 
 import core
-from core import gridding, reading
-from core.config import PipelineConfig
+from core import gridding, memory, reading
 from core.calibration import scale_of
-from core.displacement import Displacement, EpochCells, baseline_displacement, unet_displacement
-from core.errors import EmptyDataError, ModelError, ParameterError
+from core.config import FILTER_METHODS, PipelineConfig, is_number
+from core.correction import plan_unet_tiles, unet_tiles
+from core.displacement import Displacement, baseline_displacement
+from core.errors import EmptyDataError, ParameterError
 from core.grid import GridSpec
 from core.gridding import UniAccumulator
+from core.inference import DEFAULT_MODEL, load_model
+from core.memory import BYTES_PER_CELL, MEMORY_SHARE, UNTILED_BUDGET, available_memory, peak_rss
 from core.nodes import NodeGrid, NodeSquares, Region, make_nodes, read_region
 from core.progress import CancelCheck, Progress, ProgressCallback
-from core.tiling import (BYTES_PER_CELL, DEFAULT_TILE_SIZE, DENSE_BYTES_PER_CELL,
-                         UNTILED_BUDGET, CloudSource, FileStore, MemorySource, Tile, Tiling,
-                         check_scratch_space, merge, peak_rss, plan_tiles, proc_bytes,
-                         run_tiles, tile_tasks)
+from core.tiling import (DEFAULT_TILE_SIZE, CloudSource, FileStore, MemorySource, Tiling,
+                         check_scratch_space)
 
 log = logging.getLogger(__name__)
 
-#: Where the shipped default network lives (``resources/`` beside the packages).
-DEFAULT_MODEL = Path(core.__file__).resolve().parent.parent / "resources" / "model" / "default.pt"
 
 _VERSIONED = ("numpy", "scipy", "laspy", "lazrs", "pyproj", "shapely", "rasterio", "torch")
 
@@ -116,47 +115,12 @@ def raster_grid(nodes: NodeGrid, data_extent, config: PipelineConfig,
                              align=config.sparse_cell)
 
 
-#: Peak bytes held per ``uni`` cell, by method: the U-Net path keeps, per tile,
-#: both raw ``uni`` rasters plus one epoch's cleaning workspace (see
-#: :data:`core.tiling.BYTES_PER_CELL`); the baseline and the filters ``uni``,
-#: counts and the square owners (the filters' own grids are coarser and their
-#: points are accounted for by the filters themselves).
-_BYTES_PER_CELL = {"unet": BYTES_PER_CELL, "none": 24, "smrf": 24, "csf": 24, "atin": 24}
-#: Share of the available memory a run may plan to use.
-_MEMORY_SHARE = 0.8
-
-
-def _available_memory() -> int:
-    """Bytes of memory available to new allocations (``MemAvailable`` on Linux)."""
-    have = proc_bytes("/proc/meminfo", "MemAvailable")
-    return have if have is not None else \
-        os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-
-
-def _check_memory(grid: GridSpec, config: PipelineConfig, copies: int = 1,
-                  dense: bool = False) -> None:
-    """Refuse, before reading, a raster (``copies`` of it at once) that would not fit."""
-    per_cell = _BYTES_PER_CELL[config.method] + (DENSE_BYTES_PER_CELL if dense else 0)
-    need = copies * grid.nrows * grid.ncols * per_cell
-    have = _available_memory()
-    if need > _MEMORY_SHARE * have:
-        if copies == 1:
-            what, hint = f"the region needs a {grid.nrows} x {grid.ncols} cell raster", \
-                "process a smaller region"
-        else:
-            what, hint = (f"{copies} parallel tiles need {grid.nrows} x {grid.ncols} cells each",
-                          "pass a smaller --tile-size or fewer --workers")
-        raise ParameterError(
-            f"{what} (about {need / 2**30:.1f} GiB), more than the {have / 2**30:.1f} GiB of "
-            f"memory available; {hint}")
-
-
 def tile_size_for(grid: GridSpec, config: PipelineConfig, tiling: Tiling) -> float | None:
     """The tile size a U-Net run uses: ``None`` (one tile) when the raster fits."""
     if tiling.tile_size is not None:
         return tiling.tile_size or None
-    need = grid.nrows * grid.ncols * _BYTES_PER_CELL["unet"]
-    if need <= min(UNTILED_BUDGET, _MEMORY_SHARE * _available_memory()):
+    need = grid.nrows * grid.ncols * BYTES_PER_CELL
+    if need <= min(UNTILED_BUDGET, MEMORY_SHARE * available_memory()):
         return None
     return DEFAULT_TILE_SIZE
 
@@ -203,43 +167,17 @@ def uncertainty_record(config: PipelineConfig, training: dict) -> dict:
             else "u = u_scale * sqrt(exp(y2))"}
 
 
-def load_model(path: Path | None, config: PipelineConfig):
-    """Load a U-Net checkpoint (the shipped default when ``path`` is None) for ``config``."""
-    from core import network
-
-    path = DEFAULT_MODEL if path is None else Path(path)
-    if not path.exists():
-        if path == DEFAULT_MODEL:
-            raise ModelError(
-                f"no default model at {path}; pass --model PATH or use --method none")
-        raise ModelError(f"{path}: model checkpoint does not exist")
-    device = network.select_device(config.device)
-    loaded = network.load_checkpoint(path, device=device,
-                                     expect=network.expected_convention(config))
-    # channels_last lets oneDNN pick its fastest convolution kernels.
-    loaded.model.to(memory_format=network.torch.channels_last)
-    return loaded, device
-
-
-#: Ground filters of the paper's comparison: module, parameter class, filter function.
-FILTERS = {"smrf": ("core.smrf", "SMRFParams", "smrf_ground"),
-           "csf": ("core.csf", "CSFParams", "csf_ground"),
-           "atin": ("core.atin", "ATINParams", "atin_ground")}
-
-
 def filter_parts(method: str, params=None):
-    """The parameters (defaults when ``params`` is None) and filter function of a method."""
-    import importlib
+    """The parameters (defaults when ``params`` is None) and ground filter of a method."""
+    from core.ground_filters import FILTERS
 
-    module_name, params_name, fn_name = FILTERS[method]
-    module = importlib.import_module(module_name)
-    cls = getattr(module, params_name)
+    chosen = FILTERS[method]
     if params is None:
-        params = cls()
-    elif not isinstance(params, cls):
+        params = chosen.params()
+    elif not isinstance(params, chosen.params):
         raise ParameterError(
-            f"method {method!r} takes {params_name}, got {type(params).__name__}")
-    return params, getattr(module, fn_name)
+            f"method {method!r} takes {chosen.params.__name__}, got {type(params).__name__}")
+    return params, chosen.ground
 
 
 def filter_margin(config: PipelineConfig, params) -> float:
@@ -335,13 +273,50 @@ class Prepared:
     cells: tuple | None
     points: tuple | None
 
+    @functools.cached_property
+    def _owner(self) -> np.ndarray:
+        return self.squares.owner()
+
+    def square_points(self, x: np.ndarray, y: np.ndarray, z: np.ndarray,
+                      keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(node, z)`` of the points (those of the ``keep`` mask) in a node square (2.2).
+
+        The ground filters' node elevation is the median of these per node.
+        """
+        if keep is not None:
+            x, y, z = x[keep], y[keep], z[keep]
+        who = owners_of(self._owner, gridding.flat_cells(self.grid, x, y))
+        inside = who >= 0
+        return who[inside], z[inside]
+
+
+@dataclass(frozen=True)
+class CheckedInputs:
+    """What the cheap checks found, before any point is read.
+
+    Attributes
+    ----------
+    infos : (reading.CloudInfo, reading.CloudInfo)
+    epochs : reading.EpochCRS
+        The working CRS and whether epoch 2 is reprojected.
+    region : Region
+    nodes : NodeGrid
+    grid : GridSpec
+        The ``uni`` raster covering the node squares and their context.
+    """
+
+    infos: tuple
+    epochs: reading.EpochCRS
+    region: Region
+    nodes: NodeGrid
+    grid: GridSpec
+
 
 def check_inputs(epoch1, epoch2, region, config: PipelineConfig, *, crs=None, region_crs=None,
-                 margin: float | None = None, check_memory: bool = True):
+                 margin: float | None = None, check_memory: bool = True) -> CheckedInputs:
     """The cheap checks: headers, CRSs, region, overlap, nodes, raster and memory.
 
-    Returns ``(infos, epochs, region, nodes, grid)`` without reading any point.
-    ``check_memory=False`` leaves the memory check to the caller (tiled runs
+    Nothing is read beyond the headers. ``check_memory=False`` leaves the memory check to the caller (tiled runs
     check their tiles instead of the whole raster).
     """
     info1 = reading.inspect_cloud(epoch1, crs_override=crs)
@@ -356,11 +331,11 @@ def check_inputs(epoch1, epoch2, region, config: PipelineConfig, *, crs=None, re
     nodes = make_nodes(reg, config)
     grid = raster_grid(nodes, common, config, epochs.crs, margin)
     if check_memory:
-        _check_memory(grid, config)
-    return (info1, info2), epochs, reg, nodes, grid
+        memory.check_memory(grid, config)
+    return CheckedInputs((info1, info2), epochs, reg, nodes, grid)
 
 
-def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: Progress,
+def prepare(checked: CheckedInputs, config: PipelineConfig, *, collect: str | None, progress: Progress,
             timer: Timer, scratch: Path | None = None) -> Prepared:
     """Read both epochs onto the grid of :func:`check_inputs`.
 
@@ -369,7 +344,8 @@ def prepare(checked, config: PipelineConfig, *, collect: str | None, progress: P
     goes to files there instead of memory, and COPC epochs are not read here
     at all: each tile reads its window from the file (:class:`CloudSource`).
     """
-    infos, epochs, reg, nodes, grid = checked
+    infos, epochs, reg, nodes, grid = (checked.infos, checked.epochs, checked.region,
+                                       checked.nodes, checked.grid)
     log.info("%d nodes in a %d x %d cell raster (%s)", len(nodes), grid.nrows, grid.ncols,
              epochs.crs.name if epochs.crs else "no CRS")
     if scratch is not None and collect is not None:
@@ -405,96 +381,15 @@ def _copc_source(info, epoch_crs, grid: GridSpec, config: PipelineConfig,
     return CloudSource(info, epoch_crs, config.chunk_points)
 
 
-@dataclass(frozen=True)
-class UNetOutput:
-    """What the tiled U-Net step produces.
-
-    Attributes
-    ----------
-    displacement : Displacement
-    dense : core.dense.DenseDisplacement or None
-        Dense mode's R-block displacement raster, masked to the region.
-    tiling : dict
-        The tile layout and the workers' peak memory, for the run record.
-    """
-
-    displacement: Displacement
-    dense: object
-    tiling: dict
-
-
-def plan_unet_tiles(nodes: NodeGrid, grid: GridSpec, config: PipelineConfig, tiling: Tiling,
-                    dense: float | None = None) -> list[Tile]:
-    """The tiles of a U-Net run; refused, before any reading, when they would not fit in memory."""
-    tiles = plan_tiles(nodes, grid, config, tiling.tile_size, tiling.halo)
-    if tiles:
-        largest = max(tiles, key=lambda t: t.window.nrows * t.window.ncols).window
-        _check_memory(largest, config, min(tiling.worker_count, len(tiles)), dense is not None)
-    return tiles
-
-
-def unet_tiles(prep: Prepared, config: PipelineConfig, loaded, device, progress: Progress,
-               timer: Timer, tiling: Tiling | None = None, model_path: Path | None = None,
-               dense: float | None = None, tiles: list[Tile] | None = None) -> UNetOutput:
-    """Outliers, smoothing and inference of both epochs, tile by tile, then node medians (2.1).
-
-    ``tiling`` (default: one tile, in this process) says how the nodes are cut
-    and where tiles run; parallel workers load ``model_path``. ``dense`` (a
-    block side in metres) adds dense mode's displacement raster. ``tiles``
-    are those of :func:`plan_unet_tiles` (planned here when not given).
-    """
-    from core.tiling import merge_dense
-
-    tiling = tiling or Tiling()
-    if tiles is None:
-        tiles = plan_unet_tiles(prep.nodes, prep.grid, config, tiling, dense)
-    workers = min(tiling.worker_count, len(tiles))
-    parallel = tiling.scheduler is not None or workers > 1
-    if parallel and model_path is None:
-        raise ParameterError("parallel tiles need the model's checkpoint path")
-    log.info("%d tile(s) of %s m, %d worker(s)", len(tiles), tiling.tile_size or "one", workers)
-    tasks = tile_tasks(tiles, prep.nodes, prep.sources, config, dense)
-    if parallel:
-        tasks = [t.detached() for t in tasks]
-    with timer("tiles"):
-        results = run_tiles(tasks, tiling, progress, model=loaded.model if loaded else None,
-                            device=device, model_path=model_path)
-    for r in results:
-        for name, seconds in r.seconds.items():
-            timer.seconds[name] = timer.seconds.get(name, 0.0) + seconds
-    record = {**tiling.to_record(), "tiles": len(tiles),
-              "worker_peak_rss_bytes": max((r.peak_rss for r in results), default=0)}
-    with timer("displacement"):
-        (cells1, cells2), arrays = merge(results, len(prep.nodes), config)
-        u_scale = scale_of(loaded.training, config.epistemic) if loaded else 1.0
-        cells = tuple(EpochCells.build(*a[:3], config.max_correction, a[3], u_scale)
-                      for a in arrays)
-        result = unet_displacement(prep.nodes, cells1, cells2, cells, config)
-        dense_result = merge_dense(results, prep.grid, prep.region.geometry) if dense else None
-    return UNetOutput(result, dense_result, record)
-
-
-def unet_step(prep: Prepared, config: PipelineConfig, loaded, device, progress: Progress,
-              timer: Timer, tiling: Tiling | None = None,
-              model_path: Path | None = None) -> Displacement:
-    """The node displacements of :func:`unet_tiles`."""
-    return unet_tiles(prep, config, loaded, device, progress, timer, tiling,
-                      model_path).displacement
-
-
 def filter_step(prep: Prepared, config: PipelineConfig, method: str, params,
                 progress: Progress, timer: Timer) -> Displacement:
     """Median of the ground points of a filter in each node square (2.2)."""
     params, ground_fn = filter_parts(method, params)
-    owner = prep.squares.owner()
-    acc = UniAccumulator(prep.grid)
     square_points = []
     for i, (x, y, z) in enumerate(prep.points, start=1):
         with timer(f"{method}_epoch{i}"):
             ground = ground_fn(x, y, z, params, progress.sub((i - 1) / 2, i / 2))
-        who = owners_of(owner, acc.cell_index(x[ground], y[ground]))
-        keep = who >= 0
-        square_points.append((who[keep], z[ground][keep]))
+        square_points.append(prep.square_points(x, y, z, ground))
     with timer("displacement"):
         return baseline_displacement(prep.nodes, *prep.cells, *square_points, config, method)
 
@@ -547,7 +442,7 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
     timer = Timer()
     t_start = time.perf_counter()
     method = config.method
-    params = filter_parts(method, ground_filter)[0] if method in FILTERS else None
+    params = filter_parts(method, ground_filter)[0] if method in FILTER_METHODS else None
     if dense is not None:
         _check_dense(dense, config)
 
@@ -558,12 +453,12 @@ def run(epoch1: str | Path, epoch2: str | Path, region: str | Path,
                                check_memory=method != "unet")
         loaded = device = tiled = tiles = None
         if method == "unet":
-            nodes, grid = checked[3], checked[4]
+            nodes, grid = checked.nodes, checked.grid
             tiling = replace(tiling, tile_size=tile_size_for(grid, config, tiling))
             tiles = plan_unet_tiles(nodes, grid, config, tiling, dense)
             if tiling.tile_size is not None:
                 tiled = Path(tiling.scratch or tempfile.gettempdir())
-                check_scratch_space(tiled, grid, epochs=sum(not i.copc for i in checked[0]))
+                check_scratch_space(tiled, grid, epochs=sum(not i.copc for i in checked.infos))
             loaded, device = load_model(model, config)
 
     collect = {"unet": None, "none": "squares"}.get(method, "all")
@@ -610,7 +505,7 @@ def _check_dense(resolution, config: PipelineConfig) -> None:
     """Refuse a dense-mode block side the tiles cannot produce."""
     if config.method != "unet":
         raise ParameterError(f"dense mode needs method unet, got {config.method!r}")
-    number = isinstance(resolution, (int, float)) and math.isfinite(resolution)
+    number = is_number(resolution) and math.isfinite(resolution)
     ratio = resolution / config.cell_size if number else math.nan
     if not (number and config.square_size <= resolution <= config.margin
             and abs(ratio - round(ratio)) < 1e-9 * max(ratio, 1)):

@@ -80,6 +80,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.config import is_count, is_number
 from core.displacement import Displacement
 from core.errors import ParameterError
 
@@ -133,20 +134,18 @@ class IQRParams:
     def __post_init__(self) -> None:
         for name in ("window", "step", "k"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool)
-                    and math.isfinite(value) and value > 0):
+            if not (is_number(value) and math.isfinite(value) and value > 0):
                 raise ParameterError(f"{name} must be a finite positive number, got {value!r}")
         if self.step > self.window:
             raise ParameterError(
                 f"step ({self.step}) must not exceed window ({self.window}), or nodes between "
                 "windows would never be judged")
-        if not (isinstance(self.min_nodes, int) and not isinstance(self.min_nodes, bool)
-                and self.min_nodes >= 4):
+        if not (is_count(self.min_nodes) and self.min_nodes >= 4):
             raise ParameterError(
                 f"min_nodes must be an integer of at least 4 (quartiles need values), "
                 f"got {self.min_nodes!r}")
         value = self.min_flag_fraction
-        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < 1):
+        if not (is_number(value) and 0 <= value < 1):
             raise ParameterError(f"min_flag_fraction must be in [0, 1), got {value!r}")
         if not isinstance(self.detrend, bool):
             raise ParameterError(f"detrend must be true or false, got {self.detrend!r}")

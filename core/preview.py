@@ -16,9 +16,10 @@ import numpy as np
 from pyproj import CRS
 
 from core import reading
+from core.config import is_count
 from core.errors import ParameterError
 from core.grid import GridSpec, Raster
-from core.gridding import UniAccumulator
+from core.gridding import grid_cloud
 from core.progress import Progress
 
 #: Candidate cell sides (m), finest first; the first one that fits is used.
@@ -65,7 +66,7 @@ def preview_resolution(bounds: tuple[float, float, float, float],
     max_side : int
         Largest number of cells along either axis.
     """
-    if not (isinstance(max_side, int) and max_side >= 16):
+    if not (is_count(max_side) and max_side >= 16):
         raise ParameterError(f"max_side must be an integer of at least 16, got {max_side!r}")
     extent = max(bounds[2] - bounds[0], bounds[3] - bounds[1], 0.0)
     # One extra cell: the lattice grid may start up to a cell west/south of the box.
@@ -143,10 +144,7 @@ def terrain_preview(info: reading.CloudInfo, target_crs: CRS | None = None,
     res = preview_resolution(box, max_side)
     crs = target_crs if target_crs is not None else info.horizontal_crs
     grid = GridSpec.covering(*box, res, crs)
-    acc = UniAccumulator(grid)
-    for x, y, z in reading.read_points(info, target_crs=target_crs, chunk_points=chunk_points,
-                                       progress=progress):
-        acc.add(z, acc.cell_index(x, y))
-    uni = acc.result()
+    uni = grid_cloud(info, grid, target_crs=target_crs, chunk_points=chunk_points,
+                     progress=progress)
     progress.step(1.0, "shading the terrain preview")
     return TerrainPreview(uni.z, hillshade(uni.z.values, res), uni.points)

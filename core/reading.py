@@ -37,7 +37,9 @@ from laspy.vlrs.known import GeoKeyDirectoryVlr, WktCoordinateSystemVlr
 from pyproj import CRS, Transformer
 from pyproj.exceptions import ProjError
 
+from core.config import is_count
 from core.crs import describe, epsg_code, resolve_cloud_crs, same_horizontal, same_vertical_datum
+from core.crs import transformer as crs_transformer
 from core.errors import (CancelledError, CRSError, EmptyDataError, InputFileError,
                          MissingFileError, ParameterError, PointCloudFormatError)
 from core.progress import Progress
@@ -354,7 +356,7 @@ def reconcile_crs(info1: CloudInfo, info2: CloudInfo) -> EpochCRS:
                         "epochs' Z are assumed to be heights on it")
     if same_horizontal(h1, h2):
         return EpochCRS(h1, False, tuple(warnings))
-    transformer = _transformer(h2, h1, info2.path)
+    transformer = crs_transformer(h2, h1, str(info2.path))
     warnings.append(f"epoch 2 is reprojected from {describe(h2)} to epoch 1's {describe(h1)} "
                     f"({transformer.description}); Z passes through unchanged")
     if "ballpark" in transformer.description.lower():
@@ -392,7 +394,7 @@ def extent_in(info: CloudInfo, crs: CRS | None) -> BBox:
     if info.horizontal_crs is None:
         raise CRSError(f"{info.path}: the file has no CRS, so its extent cannot be given in "
                        f"{describe(crs)}; give --crs")
-    transformer = _transformer(info.horizontal_crs, crs, info.path)
+    transformer = crs_transformer(info.horizontal_crs, crs, str(info.path))
     try:
         box = transformer.transform_bounds(xmin, ymin, xmax, ymax, densify_pts=21)
     except ProjError as exc:
@@ -456,7 +458,7 @@ def read_points(info: CloudInfo, bbox: BBox | None = None, target_crs: CRS | Non
     transformer = None
     prefilter = box
     if needs_reprojection(info, target_crs):
-        transformer = _transformer(info.horizontal_crs, target_crs, info.path)
+        transformer = crs_transformer(info.horizontal_crs, target_crs, str(info.path))
         if box is not None:
             prefilter = _box_in_source(box, target_crs, info.horizontal_crs)
     return _points(info, box, prefilter, transformer, chunk_points, progress or Progress())
@@ -497,6 +499,50 @@ def read_records(info: CloudInfo, bbox: BBox | None = None, chunk_points: int = 
     """
     box = _check_read(info, bbox, chunk_points)
     return _kept_records(info, box, chunk_points, progress or Progress())
+
+
+def read_fields(info: CloudInfo, fields: tuple[str, ...], chunk_points: int = 1_000_000,
+                progress: Progress | None = None
+                ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, dict]]:
+    """Stream every point with some of its LAS fields, in the file's CRS.
+
+    The chunks and checks are those of :func:`read_points` without a box or
+    a reprojection (the caller keeps some points and reprojects only those).
+
+    Parameters
+    ----------
+    info : CloudInfo
+        The cloud, from :func:`inspect_cloud`.
+    fields : tuple of str
+        laspy dimension names, e.g. ``("classification", "return_number")``.
+    chunk_points : int
+        Points decoded per chunk.
+    progress : Progress, optional
+        As for :func:`read_points`.
+
+    Yields
+    ------
+    x, y, z : numpy.ndarray
+        float64 coordinates of a slice of a chunk, Z in metres.
+    values : dict
+        The named fields of the same points.
+
+    Raises
+    ------
+    CRSError, EmptyDataError, PointCloudFormatError, ParameterError
+        As :func:`read_points`.
+    """
+    _check_read(info, None, chunk_points)
+    return _field_chunks(info, tuple(fields), chunk_points, progress or Progress())
+
+
+def _field_chunks(info: CloudInfo, fields: tuple[str, ...], chunk_points: int,
+                  progress: Progress) -> Iterator[tuple]:
+    """The chunk loop of :func:`read_fields`."""
+    (sx, sy, _), (ox, oy, _) = info.scales, info.offsets
+    for X, Y, z, extra in _records(info, None, chunk_points, progress, _Tally(info.point_count),
+                                   fields):
+        yield _scaled(X, sx, ox), _scaled(Y, sy, oy), z, extra
 
 
 def copc_points_in(info: CloudInfo, bbox: BBox, target_crs: CRS | None = None) -> int:
@@ -597,7 +643,7 @@ def _check_read(info: CloudInfo, bbox: BBox | None, chunk_points: int) -> BBox |
         raise EmptyDataError(f"{info.path}: the file holds no points")
     if info.crs_problem is not None:
         raise CRSError(info.crs_problem)
-    if isinstance(chunk_points, bool) or not isinstance(chunk_points, int) or chunk_points <= 0:
+    if not is_count(chunk_points) or chunk_points <= 0:
         raise ParameterError(f"chunk_points must be a positive integer, got {chunk_points!r}")
     return _check_bbox(bbox)
 
@@ -610,7 +656,7 @@ def _points(info: CloudInfo, box: BBox | None, prefilter: BBox | None,
     tally = _Tally(info.point_count)
     (sx, sy, _), (ox, oy, _) = info.scales, info.offsets
     n_kept = 0
-    for X, Y, z in _records(info, prefilter, chunk_points, progress, tally):
+    for X, Y, z, _ in _records(info, prefilter, chunk_points, progress, tally):
         x, y = _scaled(X, sx, ox), _scaled(Y, sy, oy)
         if transformer is not None:
             x, y = _transform(transformer, x, y, path)
@@ -633,19 +679,20 @@ def _kept_records(info: CloudInfo, box: BBox | None, chunk_points: int,
     """The chunk loop of :func:`read_records`."""
     tally = _Tally(info.point_count)
     n_kept = 0
-    for chunk in _records(info, box, chunk_points, progress, tally):
-        n_kept += len(chunk[0])
-        yield chunk
+    for X, Y, z, _ in _records(info, box, chunk_points, progress, tally):
+        n_kept += len(X)
+        yield X, Y, z
     _check_kept(info, tally, n_kept, box)
 
 
 def _records(info: CloudInfo, box: BBox | None, chunk_points: int, progress: Progress,
-             tally: _Tally) -> Iterator[RecordChunk]:
-    """Decoded, checked chunks of stored X/Y and Z in metres, clipped to ``box``.
+             tally: _Tally, fields: tuple[str, ...] = ()) -> Iterator[tuple]:
+    """Decoded, checked chunks of stored X/Y, Z in metres and ``fields``, clipped to ``box``.
 
     ``box`` is in file units and clipped on the integers (:func:`first_records`).
     Each decoded chunk comes out in slices of at most ``_SLICE`` points;
-    slices left empty are skipped. Fills ``tally`` as it goes.
+    slices left empty are skipped. Yields ``(X, Y, z, {field: values})``.
+    Fills ``tally`` as it goes.
     """
     path = info.path
     raw = _read_raw_header(path)
@@ -672,7 +719,8 @@ def _records(info: CloudInfo, box: BBox | None, chunk_points: int, progress: Pro
             part = slice(start, start + _SLICE)
             # Contiguous copies: every later pass over a strided record field costs more.
             X, Y, Z = (np.ascontiguousarray(a[part]) for a in (points.X, points.Y, points.Z))
-            yield from _clipped(info, X, Y, Z, limits, tally)
+            extra = {name: np.asarray(getattr(points, name)[part]) for name in fields}
+            yield from _clipped(info, X, Y, Z, limits, tally, extra)
     if tally.read < tally.total:
         raise PointCloudFormatError(
             f"{path}: header claims {tally.total} points but only {tally.read} could be read "
@@ -680,7 +728,8 @@ def _records(info: CloudInfo, box: BBox | None, chunk_points: int, progress: Pro
 
 
 def _clipped(info: CloudInfo, X: np.ndarray, Y: np.ndarray, Z: np.ndarray,
-             limits: tuple[int, int, int, int] | None, tally: _Tally) -> Iterator[RecordChunk]:
+             limits: tuple[int, int, int, int] | None, tally: _Tally,
+             extra: dict) -> Iterator[tuple]:
     """One slice of stored points, checked, clipped to ``limits``, with Z in metres."""
     (sx, sy, sz), (ox, oy, oz) = info.scales, info.offsets
     (xlo, xhi), (ylo, yhi) = (X.min(), X.max()), (Y.min(), Y.max())
@@ -693,12 +742,13 @@ def _clipped(info: CloudInfo, X: np.ndarray, Y: np.ndarray, Z: np.ndarray,
         if not (x0 <= xlo and xhi <= x1 and y0 <= ylo and yhi <= y1):
             keep = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
             X, Y, Z = X[keep], Y[keep], Z[keep]
+            extra = {name: values[keep] for name, values in extra.items()}
             if not len(X):
                 return
     z = _scaled(Z, sz, oz)
     if info.z_to_metre != 1.0:
         z *= info.z_to_metre
-    yield X, Y, z
+    yield X, Y, z, extra
 
 
 def _check_kept(info: CloudInfo, tally: _Tally, n_kept: int, box: BBox | None) -> None:
@@ -876,15 +926,6 @@ def _check_plausible(path: Path, xs: np.ndarray, ys: np.ndarray, zs: np.ndarray)
             "the coordinates or their scale are corrupt")
 
 
-def _transformer(source: CRS, target: CRS, path: Path) -> Transformer:
-    """X/Y transformer from ``source`` to ``target`` (easting, northing order)."""
-    try:
-        return Transformer.from_crs(source, target, always_xy=True)
-    except ProjError as exc:
-        raise CRSError(f"{path}: cannot reproject from {describe(source)} to "
-                       f"{describe(target)}: {exc}") from exc
-
-
 def _transform(transformer: Transformer, x: np.ndarray, y: np.ndarray,
                path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Apply ``transformer``; failures of single points come back as inf."""
@@ -903,9 +944,9 @@ def _box_in_source(box: BBox, target: CRS, source: CRS) -> BBox | None:
     computed.
     """
     try:
-        back = Transformer.from_crs(target, source, always_xy=True)
+        back = crs_transformer(target, source, "the box")
         xmin, ymin, xmax, ymax = back.transform_bounds(*box, densify_pts=21)
-    except ProjError:
+    except (CRSError, ProjError):
         return None
     if not all(math.isfinite(v) for v in (xmin, ymin, xmax, ymax)):
         return None

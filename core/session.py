@@ -33,11 +33,10 @@ import numpy as np
 import shapely
 from pyproj import CRS
 
-from core import pipeline
 from core.comparison import Comparison, VariantSpec
-from core.config import PipelineConfig
+from core.config import FILTER_METHODS, PipelineConfig
 from core.displacement import Displacement, EpochCells
-from core.errors import InputFileError, MissingFileError, ParameterError
+from core.errors import InputContentError, InputFileError, MissingFileError, ParameterError
 from core.evaluation import EvaluationConfig, Reference, Variant, evaluate
 from core.export import write_atomically
 from core.nodes import NodeGrid, Region
@@ -117,30 +116,33 @@ def _crs(wkt: str | None) -> CRS | None:
 def _load_saved(path: Path, what: str, fmt: str, version: int, rebuild):
     """``rebuild(meta, arrays)`` of a saved ``.npz`` of format ``fmt`` and ``version``.
 
-    Raises :class:`MissingFileError` or a one-line :class:`InputFileError`
-    naming ``what`` ("result", "comparison") when the file is absent,
-    unreadable, without metadata, of another format or version, or
-    incomplete.
+    Raises one-line errors naming ``what`` ("result", "comparison"):
+    :class:`MissingFileError` when the file is absent, :class:`InputFileError`
+    when it cannot be read, :class:`InputContentError` when it is not a saved
+    ``.npz``, lacks metadata, is of another format or version, or is incomplete.
     """
     if not path.exists():
         raise MissingFileError(f"{path}: saved {what} does not exist")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise InputFileError(f"{path}: not a readable saved {what} ({exc})") from None
+    except (ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise InputContentError(f"{path}: not a readable saved {what} ({exc})") from None
+    except OSError as exc:
+        raise InputFileError(f"{path}: cannot read the saved {what} ({exc})") from None
     try:
         meta = json.loads(str(arrays.pop("meta")))
     except (KeyError, json.JSONDecodeError) as exc:
-        raise InputFileError(f"{path}: the saved {what} has no readable metadata ({exc})") from None
+        raise InputContentError(f"{path}: the saved {what} has no readable metadata ({exc})") \
+            from None
     if meta.get("format") != fmt or meta.get("version") != version:
-        raise InputFileError(
+        raise InputContentError(
             f"{path}: expected a {fmt} file of version {version}, got "
             f"{meta.get('format')!r} version {meta.get('version')!r}")
     try:
         return rebuild(meta, arrays)
     except (KeyError, TypeError, ValueError, ParameterError) as exc:
-        raise InputFileError(f"{path}: the saved {what} is incomplete or inconsistent "
+        raise InputContentError(f"{path}: the saved {what} is incomplete or inconsistent "
                              f"({type(exc).__name__}: {exc})") from None
 
 
@@ -237,8 +239,10 @@ def _spec_params(spec: VariantSpec):
 
 def _spec(values: dict) -> VariantSpec:
     method, params = values["method"], values["params"]
-    if method in pipeline.FILTERS:
-        cls = pipeline.filter_parts(method)[0].__class__
+    if method in FILTER_METHODS:
+        from core.ground_filters import FILTERS
+
+        cls = FILTERS[method].params
         params = cls(**params)
     elif params is not None:
         params = float(params)

@@ -1,5 +1,9 @@
 """Gaussian detrending of ``uni`` into the network input (paper, section 2.1.1).
 
+:func:`network_input` is the one place where the network's input is made from
+a raw ``uni``, for inference and for every kind of training image alike:
+outlier removal (Figure 3) and then ``hdgauss``.
+
 ``hgauss`` is ``uni`` blurred by a 41 x 41 cell Gaussian of standard deviation
 10 cells; ``hdgauss = uni - hgauss`` is what the network sees. Borders are
 replicated, as MATLAB's ``imgaussfilt`` does by default.
@@ -7,11 +11,17 @@ replicated, as MATLAB's ``imgaussfilt`` does by default.
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass, field
+
 import numpy as np
 from scipy import ndimage
 
 from core.config import PipelineConfig
 from core.errors import ParameterError
+from core.grid import Raster
+from core.outliers import remove_outliers
+from core.progress import Progress
 
 
 def gaussian_kernel(config: PipelineConfig) -> np.ndarray:
@@ -105,3 +115,51 @@ def hdgauss(uni: np.ndarray, config: PipelineConfig) -> np.ndarray:
     """
     uni = _checked(uni)
     return (uni - _blur(uni, config)).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class NetworkInput:
+    """What the network sees of one epoch's window, and the raster it corrects.
+
+    Attributes
+    ----------
+    clean : Raster
+        ``uni`` with its outliers removed and every cell filled (inpainted).
+    hdgauss : numpy.ndarray
+        float32 :func:`hdgauss` of ``clean``: the network input.
+    seconds : dict
+        Wall-clock seconds of the ``outliers`` and ``smoothing`` stages.
+    """
+
+    clean: Raster
+    hdgauss: np.ndarray
+    seconds: dict = field(default_factory=dict)
+
+
+def network_input(uni: Raster, config: PipelineConfig, progress: Progress | None = None,
+                  label: str = "") -> NetworkInput:
+    """Outlier removal (Figure 3) and then ``hdgauss`` of a raw ``uni`` window.
+
+    Parameters
+    ----------
+    uni : Raster
+        Lowest point per cell, ``NaN`` where empty, edges on ``sparse_cell``
+        multiples (as :func:`core.outliers.remove_outliers` needs).
+    config : PipelineConfig
+    progress : Progress, optional
+        The outlier removal takes its first three quarters, the smoothing the rest.
+    label : str
+        Names the epoch in the progress text.
+
+    Returns
+    -------
+    NetworkInput
+    """
+    progress = progress or Progress()
+    t0 = time.perf_counter()
+    clean = remove_outliers(uni, config, progress.sub(0.0, 0.75)).uni
+    t1 = time.perf_counter()
+    progress.sub(0.75, 1.0).step(0.0, f"Gaussian smoothing, {label}" if label
+                                 else "Gaussian smoothing")
+    x = hdgauss(clean.values, config)
+    return NetworkInput(clean, x, {"outliers": t1 - t0, "smoothing": time.perf_counter() - t1})

@@ -53,6 +53,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from core.config import is_count, is_number
 from core.errors import ParameterError
 from core.grid import GridSpec
 from core.gridding import grid_lowest
@@ -134,7 +135,7 @@ class SMRFParams:
             _check_number(name, getattr(self, name), positive=False)
         for name in ("knn", "max_cells"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+            if not (is_count(value) and value > 0):
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
         if self.zimin_fill not in ZIMIN_FILLS:
             raise ParameterError(
@@ -153,8 +154,7 @@ class SMRFParams:
 
 def _check_number(name: str, value: object, positive: bool) -> None:
     """Raise :class:`ParameterError` unless ``value`` is finite and positive (or non-negative)."""
-    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
-          and math.isfinite(value) and (value > 0 if positive else value >= 0))
+    ok = is_number(value) and math.isfinite(value) and (value > 0 if positive else value >= 0)
     if not ok:
         kind = "positive" if positive else "non-negative"
         raise ParameterError(f"{name} must be a finite {kind} number, got {value!r}")

@@ -11,6 +11,12 @@ and a few trees stand in the scene. Epoch 2 is lowered by a mining basin
 with Knothe's influence profile, and both epochs carry a small georeferencing
 offset.
 
+The terrain's low-frequency relief is procedural (a few long waves) unless the
+spec names an ALS file (``relief_file``): then the detrended relief of that
+file's ground (:mod:`core.relief`) replaces the waves, shifted, rotated,
+mirrored where the file is smaller than the scene and scaled in height, on the
+scene's own tilt.
+
 A photogrammetric cloud shows the top of what is there: on bare soil the
 ground with 2–3 cm noise, in crops mostly the upper canopy, with noise that
 grows with height, and the ground only where it can be seen. Image matching
@@ -75,6 +81,10 @@ _MAIZE_ROWS = 0.75
 
 #: Cell of the rasters that hold holes and lodged patches (m).
 _MASK_RES = 0.05
+#: Share of :meth:`SceneSpec.random` scenes laid on real relief when files are given.
+RELIEF_SHARE = 0.5
+#: Range of the height factor drawn for real relief.
+_RELIEF_SCALE = (0.5, 1.5)
 
 
 @dataclass(frozen=True)
@@ -144,6 +154,21 @@ class SceneSpec:
     roads, ditches : int
         Farm roads (3-6 m, cambered) and drainage ditches (0.4-1.5 m deep, real
         ground) laid along strip edges.
+    relief_file : str or None
+        An ALS file (LAS/LAZ with classified ground and a CRS in metres) whose
+        detrended ground relief (:func:`core.relief.load_relief`) replaces the
+        procedural waves (``relief`` is then unused); ``None``: procedural terrain.
+    relief_rotation : float
+        Angle by which the file's relief is turned, counter-clockwise (degrees).
+    relief_offset : (float, float)
+        Where the scene's centre lies in the file, as shares (0 to 1) of the
+        range of centres that keep the whole scene inside the file in x and y
+        (of the whole file where it is smaller than the scene; the relief is
+        mirrored beyond its edges).
+    relief_scale : float
+        Factor on the relief's heights.
+    relief_flip : bool
+        Whether the relief is mirrored (east-west, before the rotation).
     """
 
     seed: int = 0
@@ -174,6 +199,11 @@ class SceneSpec:
     maize_rows: bool = False
     roads: int = 0
     ditches: int = 0
+    relief_file: str | None = None
+    relief_rotation: float = 0.0
+    relief_offset: tuple[float, float] = (0.5, 0.5)
+    relief_scale: float = 1.0
+    relief_flip: bool = False
 
     def __post_init__(self) -> None:
         for name in ("size", "density", "basin_radius"):
@@ -192,9 +222,26 @@ class SceneSpec:
         if self.covers is not None and not set(self.covers) <= set(COVERS):
             raise ParameterError(
                 f"covers must name two of {', '.join(COVER_NAMES)}, got {self.covers!r}")
+        if self.relief_file is not None:
+            if not isinstance(self.relief_file, (str, Path)) or not str(self.relief_file):
+                raise ParameterError(f"relief_file must be a path, got {self.relief_file!r}")
+            object.__setattr__(self, "relief_file", str(self.relief_file))
+        offset = tuple(self.relief_offset) if isinstance(self.relief_offset, (tuple, list)) else ()
+        if len(offset) != 2 or not all(isinstance(f, (int, float, np.floating))
+                                       and not isinstance(f, bool) and 0 <= f <= 1
+                                       for f in offset):
+            raise ParameterError(
+                f"relief_offset must be two shares in [0, 1], got {self.relief_offset!r}")
+        object.__setattr__(self, "relief_offset", tuple(float(f) for f in offset))
+        if not 0 < self.relief_scale < np.inf:
+            raise ParameterError(f"relief_scale must be positive, got {self.relief_scale!r}")
+        if not np.isfinite(self.relief_rotation):
+            raise ParameterError(f"relief_rotation must be finite, got {self.relief_rotation!r}")
 
     @classmethod
-    def random(cls, seed: int, size: float = 40.0, margin: float = 6.0, **fixed) -> SceneSpec:
+    def random(cls, seed: int, size: float = 40.0, margin: float = 6.0,
+               relief_files: tuple = (), relief_share: float = RELIEF_SHARE,
+               **fixed) -> SceneSpec:
         """A scene with every free parameter drawn from realistic ranges.
 
         Densities span sparse to dense UAV blocks (100-3000 points/m²), slopes up
@@ -202,6 +249,11 @@ class SceneSpec:
         open to closed and up to 3.6 m tall, matching artefacts from none to
         strong, roads and ditches; ``fixed`` overrides any field. The ranges are
         part of :data:`GENERATOR_VERSION`.
+
+        With ``relief_files`` (ALS files, see :func:`draw_relief`), a share
+        ``relief_share`` of the scenes lies on the real relief of one of them.
+        That draw has a stream of its own, so every other field, and every
+        scene drawn without real relief, is the scene drawn without the files.
         """
         rng = np.random.default_rng([seed, 99])
         drawn = dict(
@@ -227,6 +279,7 @@ class SceneSpec:
             roads=int(rng.choice(3, p=[0.5, 0.35, 0.15])),
             ditches=int(rng.choice(3, p=[0.55, 0.3, 0.15])),
         )
+        drawn.update(draw_relief(seed, relief_files, relief_share))
         return cls(seed=seed, size=size, margin=margin, **{**drawn, **fixed})
 
     @property
@@ -318,6 +371,47 @@ class Scene:
             self.basin_centre = spec.basin_centre
         self.offset = rng.normal(0, spec.epoch_offset, 2)
         self._draw_version3(extent, full, growth)
+        self._place_relief(extent)
+
+    def _place_relief(self, extent: float) -> None:
+        """Load the spec's real relief and place the scene on it (draws nothing)."""
+        spec = self.spec
+        self.relief = None
+        if spec.relief_file is None:
+            return
+        from core.relief import load_relief
+
+        self.relief = load_relief(spec.relief_file)
+        # Every rotation of the scene's data square fits in a circle of this radius.
+        radius = extent * np.sqrt(2) / 2
+        centre = []
+        for share, length in zip(spec.relief_offset, (self.relief.width, self.relief.height)):
+            room = length - 2 * radius
+            centre.append(radius + share * room if room >= 0 else share * length)
+        self.relief_centre = (float(centre[0]), float(centre[1]))
+        angle = np.deg2rad(spec.relief_rotation)
+        self.relief_turn = (float(np.cos(angle)), float(np.sin(angle)))
+
+    def relief_coordinates(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where scene points ``(x, y)`` fall in the relief file (m from its first node).
+
+        Offsets from the scene centre are mirrored (``relief_flip``), turned by
+        ``relief_rotation`` and added to :attr:`relief_centre`; they are not
+        folded into the file (:meth:`core.relief.Relief.__call__` does that).
+        """
+        cx, cy = self.spec.centre
+        dx, dy = np.asarray(x, dtype=np.float64) - cx, np.asarray(y, dtype=np.float64) - cy
+        if self.spec.relief_flip:
+            dx = -dx
+        cos, sin = self.relief_turn
+        return (self.relief_centre[0] + cos * dx - sin * dy,
+                self.relief_centre[1] + sin * dx + cos * dy)
+
+    def real_relief(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The scaled real relief at scene points (0 without a relief file)."""
+        if self.relief is None:
+            return np.zeros(np.broadcast(np.asarray(x), np.asarray(y)).shape)
+        return self.spec.relief_scale * self.relief(*self.relief_coordinates(x, y))
 
     def _draw_version3(self, extent: float, full: np.ndarray, growth: np.ndarray) -> None:
         """Draw what generator version 3 added, from a stream of its own.
@@ -398,10 +492,16 @@ class Scene:
         return idx, across
 
     def terrain(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Smooth terrain shared by both epochs (no furrows, no basin)."""
+        """Smooth terrain shared by both epochs (no furrows, no basin).
+
+        The regional plane plus either the procedural waves or, with a relief
+        file, the real relief in their place.
+        """
         s = self.spec
         dx, dy = x - s.origin[0], y - s.origin[1]
         z = s.base_elevation + self.gradient[0] * dx + self.gradient[1] * dy
+        if self.relief is not None:
+            return z + self.real_relief(x, y)
         for wavelength, direction, phase, amp in self.waves:
             along = dx * np.cos(direction) + dy * np.sin(direction)
             z = z + amp * np.sin(2 * np.pi * along / wavelength + phase)
@@ -622,6 +722,42 @@ class Scene:
         return self.subsidence(x, y)
 
 
+def draw_relief(seed: int, relief_files=(), share: float = RELIEF_SHARE) -> dict:
+    """The real-relief fields of :class:`SceneSpec` drawn for ``seed``.
+
+    Parameters
+    ----------
+    seed : int
+        The scene seed; the draw has its own stream (``[seed, 99, 1]``).
+    relief_files : sequence of str or pathlib.Path
+        ALS files to choose from (see :func:`core.relief.usable`); empty: none.
+    share : float
+        Probability that the scene uses one of them (0 to 1).
+
+    Returns
+    -------
+    dict
+        ``relief_file`` (one of the files, picked uniformly), a rotation of
+        0-360°, an offset anywhere in the file, a height factor of 0.5-1.5 and
+        a mirror flag; empty when the scene keeps procedural terrain. The same
+        number of values is drawn either way, so the draw of a seed does not
+        depend on ``share``'s outcome.
+    """
+    if not 0 <= share <= 1:
+        raise ParameterError(f"relief share must be in [0, 1], got {share!r}")
+    files = [str(f) for f in relief_files]
+    if not files:
+        return {}
+    rng = np.random.default_rng([seed, 99, 1])
+    uses = rng.random() < share
+    pick = int(rng.integers(len(files)))
+    drawn = dict(relief_file=files[pick], relief_rotation=float(rng.uniform(0, 360)),
+                 relief_offset=(float(rng.random()), float(rng.random())),
+                 relief_scale=float(rng.uniform(*_RELIEF_SCALE)),
+                 relief_flip=bool(rng.random() < 0.5))
+    return drawn if uses else {}
+
+
 def _band(across: np.ndarray, edges: np.ndarray, half: np.ndarray
           ) -> tuple[np.ndarray, np.ndarray]:
     """Which band along a strip edge each point lies in (−1: none), and its distance from the edge."""
@@ -689,5 +825,10 @@ def write_scene(folder: Path, spec: SceneSpec, compress: bool = True) -> dict[st
     paths["region"].write_text(json.dumps(region), encoding="utf-8")
     truth = {"spec": asdict(spec), "basin_centre": list(scene.basin_centre),
              "covers": [[COVER_NAMES[c] for c in row] for row in scene.cover]}
+    if scene.relief is not None:
+        # The scene centre's place in the relief raster, whose first node lies
+        # at ``origin`` in the file's CRS.
+        truth["relief"] = {"centre": list(scene.relief_centre), "origin": list(scene.relief.origin),
+                           "res": scene.relief.res}
     paths["truth"].write_text(json.dumps(truth, indent=2), encoding="utf-8")
     return paths

@@ -56,22 +56,21 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import laspy
 import numpy as np
-from pyproj import CRS, Transformer
+from pyproj import CRS
 from pyproj.exceptions import CRSError as PyprojCRSError
-from pyproj.exceptions import ProjError
 from scipy import ndimage
 from scipy.interpolate import LinearNDInterpolator
 from scipy.spatial import QhullError, cKDTree
 from shapely.geometry.base import BaseGeometry
 
 from core import reading
-from core.config import PipelineConfig
-from core.crs import describe, same_horizontal, same_vertical_datum, split_crs
+from core.config import PipelineConfig, is_count, is_number
+from core.crs import describe, same_vertical_datum, split_crs
+from core.crs import transformer as crs_transformer
 from core.csvtable import read_csv_table
-from core.errors import (CancelledError, CRSError, EmptyDataError, InputFileError,
-                         MissingFileError, ParameterError, PointCloudFormatError)
+from core.errors import (CRSError, EmptyDataError, InputContentError, InputFileError,
+                         MissingFileError, ParameterError)
 from core.grid import GridSpec, Raster, open_raster_file
 from core.progress import Progress
 from core.training import TrainingImage, image_from_rasters
@@ -91,9 +90,9 @@ SPLITS = ("train", "validation")
 TIN_BUFFER = 10.0
 #: Tiles whose UAV points are read in one pass over the file (a row of tiles).
 TILES_PER_READ = 8
-#: Exceptions that pass through the broad catch around laspy/lazrs (lazrs panics
-#: derive from BaseException only).
-_NOT_FORMAT_ERRORS = (KeyboardInterrupt, SystemExit, GeneratorExit, MemoryError, CancelledError)
+#: The LAS fields :func:`read_ground` needs beside the coordinates.
+_GROUND_FIELDS = ("classification", "return_number", "number_of_returns", "withheld",
+                  "point_source_id")
 
 
 @dataclass(frozen=True)
@@ -141,13 +140,13 @@ class TargetConfig:
         for name in ("max_point_gap", "check_tolerance", "exclusion_radius", "tile_size",
                      "max_input_gap", "max_raster_cell"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if not (is_number(value) and math.isfinite(value) and value > 0):
                 raise ParameterError(f"{name} must be a positive number, got {value!r}")
-        if not (isinstance(self.min_strip_checks, int) and self.min_strip_checks > 0):
+        if not (is_count(self.min_strip_checks) and self.min_strip_checks > 0):
             raise ParameterError(
                 f"min_strip_checks must be a positive integer, got {self.min_strip_checks!r}")
         classes = self.reference_classes
-        if not classes or not all(isinstance(c, int) and 0 <= c <= 255 for c in classes):
+        if not classes or not all(is_count(c) and 0 <= c <= 255 for c in classes):
             raise ParameterError(
                 f"reference_classes must be LAS classes 0-255, got {classes!r}")
 
@@ -199,7 +198,7 @@ def read_check_points(path: str | Path) -> CheckPoints:
     head, header, rows = table.header_line, table.header, table.rows
     missing = [c for c in ("x", "y", "z") if c not in header]
     if missing:
-        raise InputFileError(
+        raise InputContentError(
             f"{path}: line {head}: the header must name the columns x, y and z (found "
             f"{', '.join(header) or 'none'}; missing {', '.join(missing)}); a header row is "
             "required")
@@ -213,7 +212,7 @@ def read_check_points(path: str | Path) -> CheckPoints:
             except ValueError:
                 v = math.nan
             if not math.isfinite(v):
-                raise InputFileError(
+                raise InputContentError(
                     f"{path}: line {line}, column {name}: expected a finite number in metres, "
                     f"got {text!r}")
             values[k, i] = v
@@ -261,32 +260,6 @@ class GroundPoints:
         for strip, dz in shifts.items():
             z[self.strip == strip] += dz
         return GroundPoints(self.x, self.y, z, self.strip, self.source)
-
-
-def _transformer(source: CRS, target: CRS, what: str, tolerance: float) -> Transformer | None:
-    """X/Y transformer from ``source`` to ``target``; ``None`` when they are the same.
-
-    Raises
-    ------
-    CRSError
-        When PROJ knows no transformation accurate to ``tolerance`` metres
-        (a datum change without grids is good to a metre at best).
-    """
-    if same_horizontal(source, target):
-        return None
-    try:
-        transformer = Transformer.from_crs(source, target, always_xy=True)
-    except ProjError as exc:
-        raise CRSError(f"{what} is in {describe(source)}, the UAV epoch in {describe(target)}, "
-                       f"and no transformation between them exists: {exc}") from None
-    if not 0 <= transformer.accuracy <= tolerance:
-        accuracy = ("of unknown accuracy" if transformer.accuracy < 0
-                    else f"accurate to {transformer.accuracy:g} m")
-        raise CRSError(
-            f"{what} is in {describe(source)}, the UAV epoch in {describe(target)}; the best "
-            f"transformation PROJ knows here is {accuracy}, not the {tolerance:g} m the targets "
-            "need; reproject it with a precise transformation first")
-    return transformer
 
 
 def read_ground(info: reading.CloudInfo, bbox: BBox | None = None,
@@ -337,53 +310,27 @@ def read_ground(info: reading.CloudInfo, bbox: BBox | None = None,
         if info.horizontal_crs is None:
             raise CRSError(f"{path}: the ALS cloud has no CRS, the UAV epoch is in "
                            f"{describe(target_crs)}; give a crs")
-        transformer = _transformer(info.horizontal_crs, target_crs, f"{path}", tolerance)
+        transformer = crs_transformer(info.horizontal_crs, target_crs, f"{path}", tolerance)
     wanted = np.zeros(256, dtype=bool)
     wanted[list(classes)] = True
     found = np.zeros(256, dtype=np.int64)
     parts, n_read = [], 0
-    try:
-        reader = laspy.open(str(path))
-    except _NOT_FORMAT_ERRORS:
-        raise
-    except BaseException as exc:
-        raise PointCloudFormatError(f"{path}: laspy cannot read the header: "
-                                    f"{_one_line(exc)}") from None
-    with reader:
-        chunks = iter(reader.chunk_iterator(chunk_points))
-        while True:
-            try:
-                chunk = next(chunks)
-            except StopIteration:
-                break
-            except _NOT_FORMAT_ERRORS:
-                raise
-            except BaseException as exc:
-                raise PointCloudFormatError(f"{path}: points cannot be decoded after {n_read} "
-                                            f"of {info.point_count}: {_one_line(exc)}") from None
-            n_read += len(chunk)
-            cls = np.asarray(chunk.classification, dtype=np.int64)
-            found += np.bincount(cls, minlength=256)
-            keep = (wanted[cls]
-                    & (np.asarray(chunk.return_number) == np.asarray(chunk.number_of_returns))
-                    & ~np.asarray(chunk.withheld, dtype=bool))
-            if keep.any():
-                x = np.asarray(chunk.x, dtype=np.float64)[keep]
-                y = np.asarray(chunk.y, dtype=np.float64)[keep]
-                z = np.asarray(chunk.z, dtype=np.float64)[keep] * info.z_to_metre
-                strip = np.asarray(chunk.point_source_id, dtype=np.int64)[keep]
-                if transformer is not None:
-                    x, y = transformer.transform(x, y, errcheck=False)
-                    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-                inside = np.isfinite(x) & np.isfinite(y)
-                if bbox is not None:
-                    inside &= (x >= bbox[0]) & (x <= bbox[2]) & (y >= bbox[1]) & (y <= bbox[3])
-                parts.append((x[inside], y[inside], z[inside], strip[inside]))
-            progress.step(n_read / max(info.point_count, 1),
-                          f"reading ALS {path.name}: {n_read:,} of {info.point_count:,} points")
-    if n_read < info.point_count:
-        raise PointCloudFormatError(f"{path}: header claims {info.point_count} points but only "
-                                    f"{n_read} could be read (the file is truncated)")
+    for x, y, z, f in reading.read_fields(info, _GROUND_FIELDS, chunk_points, progress):
+        n_read += len(x)
+        cls = np.asarray(f["classification"], dtype=np.int64)
+        found += np.bincount(cls, minlength=256)
+        keep = (wanted[cls] & (np.asarray(f["return_number"]) == np.asarray(f["number_of_returns"]))
+                & ~np.asarray(f["withheld"], dtype=bool))
+        if keep.any():
+            x, y, z = x[keep], y[keep], z[keep]
+            strip = np.asarray(f["point_source_id"], dtype=np.int64)[keep]
+            if transformer is not None:
+                x, y = transformer.transform(x, y, errcheck=False)
+                x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+            inside = np.isfinite(x) & np.isfinite(y)
+            if bbox is not None:
+                inside &= (x >= bbox[0]) & (x <= bbox[2]) & (y >= bbox[1]) & (y <= bbox[3])
+            parts.append((x[inside], y[inside], z[inside], strip[inside]))
     x, y, z, strip = (np.concatenate([p[i] for p in parts]) if parts else np.zeros(0)
                       for i in range(4))
     if not len(x):
@@ -561,7 +508,7 @@ def _open_raster(path: Path, work_crs: CRS | None, what: str, targets: TargetCon
             # GDAL needs a CRS; the same one on both sides makes it only resample.
             same = _rio_crs(raster_crs or work_crs or CRS.from_epsg(3857))
             return src, same, same
-        if _transformer(raster_crs, work_crs, f"{path} ({what})", cell_size) is None:
+        if crs_transformer(raster_crs, work_crs, f"{path} ({what})", cell_size) is None:
             same = _rio_crs(work_crs)
             return src, same, same
         return src, _rio_crs(raster_crs), _rio_crs(work_crs)
@@ -744,7 +691,7 @@ def _manifest_path(row: dict[str, str], column: str, base: Path, where: str) -> 
     text = row.get(column, "")
     if not text:
         if column in MANIFEST_COLUMNS[:2]:
-            raise InputFileError(f"{where}, column {column}: empty, expected a file")
+            raise InputContentError(f"{where}, column {column}: empty, expected a file")
         return None
     path = Path(text)
     path = path if path.is_absolute() else base / path
@@ -777,7 +724,7 @@ def read_manifest(path: str | Path) -> list[TargetSet]:
     if unknown or missing:
         problems = ([f"missing {', '.join(missing)}"] if missing else []) + \
             ([f"unknown {', '.join(unknown)}"] if unknown else [])
-        raise InputFileError(
+        raise InputContentError(
             f"{path}: line {head}: the header must name uav and reference and may name "
             f"{', '.join(MANIFEST_COLUMNS[2:])}; {'; '.join(problems)}")
     sets = []
@@ -884,7 +831,7 @@ def check_set(tset: TargetSet, config: PipelineConfig, targets: TargetConfig) ->
                         label)
             boxes.append(("ALS", reading.extent_in(als, None)))
         else:
-            _transformer(als.horizontal_crs, crs, f"{tset.reference}", config.cell_size)
+            crs_transformer(als.horizontal_crs, crs, f"{tset.reference}", config.cell_size)
             boxes.append(("ALS", reading.extent_in(als, crs)))
         if uav.vertical_crs is not None and als.vertical_crs is not None \
                 and not same_vertical_datum(uav.vertical_crs, als.vertical_crs):
@@ -977,8 +924,7 @@ def set_images(checked: CheckedSet, config: PipelineConfig, targets: TargetConfi
     """
     from rasterio.features import geometry_mask
 
-    from core.gridding import UniAccumulator
-    from core.outliers import remove_outliers
+    from core.gridding import UniAccumulator, grid_cloud
 
     progress = progress or Progress()
     tset = checked.target_set
@@ -1019,16 +965,12 @@ def set_images(checked: CheckedSet, config: PipelineConfig, targets: TargetConfi
         ctx_boxes = [(b[0] - ctx, b[1] - ctx, b[2] + ctx, b[3] + ctx) for b in run]
         band = _grid_of((ctx_boxes[0][0], ctx_boxes[0][1], ctx_boxes[-1][2], ctx_boxes[0][3]),
                         config.cell_size, checked.crs)
-        acc = UniAccumulator(band)
         try:
-            for x, y, z in reading.read_points(checked.uav, bbox=band.bounds,
-                                               chunk_points=config.chunk_points,
-                                               progress=work.sub(done / len(boxes),
-                                                                 (done + 0.5) / len(boxes))):
-                acc.add(z, acc.cell_index(x, y))
+            uni = grid_cloud(checked.uav, band, chunk_points=config.chunk_points,
+                             progress=work.sub(done / len(boxes), (done + 0.5) / len(boxes)))
         except EmptyDataError:
             log.info("%s: no UAV point in %s", tset.label, band.bounds)
-        uni = acc.result()
+            uni = UniAccumulator(band).result()
         for box, cbox in zip(run, ctx_boxes):
             done += 1
             work.step(done / len(boxes), f"training images: {tset.uav.name}, tile {done} of "
@@ -1058,8 +1000,7 @@ def set_images(checked: CheckedSet, config: PipelineConfig, targets: TargetConfi
             if not (np.isfinite(reference[inner]) & support[inner]).any():
                 tally["skipped_empty"] += 1
                 continue
-            clean = remove_outliers(Raster(uni.z.values[win], grid), config).uni.values
-            full = image_from_rasters(clean, reference, config,
+            full = image_from_rasters(Raster(uni.z.values[win], grid), reference, config,
                                       f"{tset.uav.name} tile {box[0]:.0f},{box[1]:.0f}", support)
             image = TrainingImage(np.ascontiguousarray(full.hdgauss[inner]),
                                   np.ascontiguousarray(full.target[inner]), full.name)

@@ -5,8 +5,8 @@ window is its node squares plus the context margin
 (:attr:`core.config.PipelineConfig.margin`) plus a ``halo``, snapped outward
 to whole sparse cells and cut to the run's ``uni`` grid, so it is a window of
 that grid's lattice: the same cells with the same values. Each tile is
-cleaned, smoothed and inferred on its own; the node rows are merged in node
-order.
+cleaned, smoothed and inferred on its own (:mod:`core.correction`); the node
+rows are merged in node order.
 
 Every step is local except harmonic inpainting, whose fill of a gap depends
 on the whole gap. A tile's result therefore equals the untiled one wherever
@@ -29,22 +29,20 @@ from __future__ import annotations
 import logging
 import math
 import os
-import resource
 import shutil
-import time
-from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from pyproj import CRS
 
 from core import gridding, reading
-from core.config import PipelineConfig
+from core.config import PipelineConfig, is_count, is_number
 from core.errors import EmptyDataError, OutputError, ParameterError
-from core.grid import GridSpec, Raster
-from core.nodes import NodeGrid, NodeSquares
+from core.grid import GridSpec
+from core.nodes import NodeGrid
 from core.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -54,16 +52,6 @@ log = logging.getLogger(__name__)
 DEFAULT_TILE_SIZE = 150.0
 #: Context beyond the margin, so gaps up to this wide are filled as untiled.
 DEFAULT_HALO = 10.0
-#: Peak resident bytes per window cell of one tile: both epochs' raw ``uni``
-#: plus the outlier removal, inpainting and smoothing workspace of one epoch at
-#: a time (measured: about 110 B traced by tracemalloc, 196 B of resident
-#: memory per raster cell for a whole untiled run, allocator slack included).
-BYTES_PER_CELL = 200
-#: Extra bytes per window cell in dense mode: both epochs' cleaned ``uni``,
-#: observed mask, dense correction and ``ln σ²``.
-DENSE_BYTES_PER_CELL = 40
-#: An automatic run stays untiled while its raster needs at most this much.
-UNTILED_BUDGET = 4 * 2**30
 #: Rows of the scratch raster written or scanned at once.
 _ROW_BLOCK_BYTES = 64 * 2**20
 
@@ -77,7 +65,7 @@ class Tiling:
     tile_size : float or None
         Side of a tile in metres, a whole multiple of the node spacing
         (rounded down to one); ``0`` keeps the survey as one tile; ``None``
-        keeps it as one tile when its raster fits in :data:`UNTILED_BUDGET`
+        keeps it as one tile when its raster fits in :data:`core.memory.UNTILED_BUDGET`
         and available memory, and uses :data:`DEFAULT_TILE_SIZE` otherwise.
     halo : float
         Context beyond the margin, in whole metres.
@@ -101,15 +89,15 @@ class Tiling:
 
     def __post_init__(self) -> None:
         if self.tile_size is not None and not (
-                isinstance(self.tile_size, (int, float)) and math.isfinite(self.tile_size)
+                is_number(self.tile_size) and math.isfinite(self.tile_size)
                 and self.tile_size >= 0):
             raise ParameterError(
                 f"tile size must be a number of metres >= 0 (0: one tile), got "
                 f"{self.tile_size!r}")
-        if not (isinstance(self.halo, (int, float)) and self.halo >= 0
+        if not (is_number(self.halo) and self.halo >= 0
                 and float(self.halo).is_integer()):
             raise ParameterError(f"tile halo must be a whole number of metres >= 0, got {self.halo!r}")
-        if self.workers is not None and not (isinstance(self.workers, int) and self.workers > 0):
+        if self.workers is not None and not (is_count(self.workers) and self.workers > 0):
             raise ParameterError(f"workers must be a positive integer, got {self.workers!r}")
 
     @property
@@ -310,236 +298,13 @@ def check_scratch_space(folder: Path, grid: GridSpec, epochs: int = 2) -> None:
             f"{free / 2**30:.1f} GiB free; pass --scratch DIR on a larger disk")
 
 
-@dataclass(frozen=True)
-class TileResult:
-    """Node rows of one tile, in the order of :attr:`Tile.nodes`.
+class TileJob(Protocol):
+    """A tile's work as the executors see it (:class:`core.correction.TileTask`)."""
 
-    Attributes
-    ----------
-    index : int
-    nodes : ndarray of int
-        Indices into the run's nodes.
-    cells : (ndarray, ndarray)
-        Non-empty raw ``uni`` cells of each node square, per epoch.
-    uni, correction, log_variance, epistemic : (ndarray, ndarray)
-        Per epoch, ``(n, output_cells²)`` cleaned ``uni``, correction,
-        ``ln σ²`` and epistemic variance of each node's square (``NaN`` rows
-        for nodes not inferred; epistemic ``None`` without test-time passes).
-    seconds : dict
-        Wall-clock seconds per stage inside the tile.
-    peak_rss : int
-        High-water resident memory of the process that ran the tile, bytes.
-    dense : core.dense.DenseDisplacement or None
-        Dense mode: the R-blocks whose centres lie in the tile's core (others ``NaN``).
-    """
-
-    index: int
-    nodes: np.ndarray
-    cells: tuple
-    uni: tuple
-    correction: tuple
-    log_variance: tuple
-    epistemic: tuple = (None, None)
-    seconds: dict = field(default_factory=dict)
-    peak_rss: int = 0
-    dense: object = None
-
-
-def _libc():
-    """glibc through ctypes, or ``None`` elsewhere (then the allocator is left alone)."""
-    global _LIBC
-    if _LIBC is None:
-        import ctypes
-        import ctypes.util
-
-        try:
-            _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
-            _LIBC.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-        except (OSError, AttributeError):
-            _LIBC = False
-    return _LIBC or None
-
-
-_LIBC = None
-#: glibc's ``M_MMAP_THRESHOLD`` parameter number.
-_M_MMAP_THRESHOLD = -3
-
-
-def bound_allocator() -> None:
-    """Keep freed tile rasters from piling up in the heap (glibc; once per process).
-
-    glibc serves blocks below an adaptive threshold (up to 32 MB) from its
-    heap and keeps them after they are freed; with rasters of varying sizes
-    tile after tile the heap fragments and resident memory creeps up (to 3x
-    the traced peak here). A fixed 1 MiB threshold maps every raster-sized
-    block on its own, so it goes back to the system when freed.
-    """
-    global _BOUNDED
-    libc = _libc()
-    if libc is not None and not _BOUNDED:
-        libc.mallopt(_M_MMAP_THRESHOLD, 1 << 20)
-        _BOUNDED = True
-
-
-_BOUNDED = False
-
-
-def release_freed_memory() -> None:
-    """Return the heap's free pages to the system after a tile (glibc)."""
-    libc = _libc()
-    if libc is not None:
-        libc.malloc_trim(0)
-
-
-def peak_rss() -> int:
-    """High-water resident memory of this process's own address space, bytes.
-
-    Linux's ``VmHWM``: ``getrusage``'s ``ru_maxrss`` also keeps the high-water
-    mark of the process that forked this one (a GUI, a benchmark that has
-    just written a survey), which says nothing about the run.
-    """
-    hwm = proc_bytes("/proc/self/status", "VmHWM")
-    return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-
-
-def proc_bytes(path: str, key: str) -> int | None:
-    """The ``key: N kB`` field of a Linux ``/proc`` file in bytes; ``None`` if unreadable."""
-    try:
-        with open(path, encoding="ascii") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
-def determinable(cells1: np.ndarray, cells2: np.ndarray, fits: np.ndarray,
-                 config: PipelineConfig) -> np.ndarray:
-    """Nodes that some ``ulim`` could determine: patch on the grid, squares not half empty."""
-    full = config.output_cells ** 2
-    limit = config.max_empty_fraction * full
-    return fits & ((full - cells1) < limit) & ((full - cells2) < limit)
-
-
-def process_tile(tile: Tile, nodes: NodeGrid, rasters: tuple[np.ndarray, np.ndarray],
-                 config: PipelineConfig, model, device, progress: Progress,
-                 dense: float | None = None) -> TileResult:
-    """Outliers, smoothing and inference of one tile's window, for both epochs (2.1).
-
-    ``rasters`` are the window's raw ``uni`` of each epoch (``NaN`` empty);
-    ``nodes`` are the tile's nodes. With ``dense`` (a block side R in metres)
-    the network also runs over the whole window (:mod:`core.dense`) and the
-    tile returns the displacement of the R-blocks centred in its core.
-    """
-    from core.inference import predict_squares
-    from core.outliers import remove_outliers
-    from core.smoothing import hdgauss
-
-    bound_allocator()
-    seconds: dict[str, float] = {}
-    squares = NodeSquares.of(nodes, tile.window, config)
-    cells = tuple((squares.take(np.isfinite(z), False)).sum(axis=1) for z in rasters)
-    which = determinable(*cells, squares.fits, config)
-    n, side = len(nodes), config.output_cells ** 2
-    empty = np.full((n, side), np.nan, dtype=np.float32)
-    uni, corr, logvar, epi, dense_epochs = [], [], [], [], []
-    work = which.any() or (dense is not None and all(np.isfinite(z).any() for z in rasters))
-    for i, z in enumerate(rasters, start=1):
-        if not work:
-            uni.append(empty.astype(np.float64))
-            corr.append(empty)
-            logvar.append(empty)
-            epi.append(None if config.epistemic == "none" else empty)
-            continue
-        base = (i - 1) / 2
-        t0 = time.perf_counter()
-        clean = remove_outliers(Raster(z, tile.window), config, progress.sub(base, base + 0.15))
-        t1 = time.perf_counter()
-        progress.sub(base + 0.15, base + 0.2).step(0.0, f"Gaussian smoothing, epoch {i}")
-        net_input = hdgauss(clean.uni.values, config)
-        t2 = time.perf_counter()
-        c, lv, ep = predict_squares(net_input, squares, which, model, config, device,
-                                progress.sub(base + 0.2, base + 0.5 if dense is None else 0.35))
-        t3 = time.perf_counter()
-        uni.append(squares.take(clean.uni.values, np.nan))
-        corr.append(c)
-        logvar.append(lv)
-        epi.append(ep)
-        for name, dt in (("outliers", t1 - t0), ("smoothing", t2 - t1), ("inference", t3 - t2)):
-            seconds[f"{name}_epoch{i}"] = dt
-        if dense is not None:
-            from core.dense import DenseEpoch, predict_dense
-
-            dc, dlv = predict_dense(Raster(net_input, tile.window), model, config, device,
-                                    progress.sub(base + 0.35, base + 0.5))
-            dense_epochs.append(DenseEpoch(clean.uni, np.isfinite(z), dc, dlv))
-            seconds[f"dense_inference_epoch{i}"] = time.perf_counter() - t3
-        del net_input, clean
-    piece = _dense_piece(tile, dense_epochs, dense, config) if dense_epochs else None
-    release_freed_memory()
-    return TileResult(tile.index, tile.nodes, cells, tuple(uni), tuple(corr), tuple(logvar),
-                      tuple(epi), seconds, peak_rss(), piece)
-
-
-def _dense_piece(tile: Tile, epochs: list, resolution: float, config: PipelineConfig):
-    """The tile's dense displacement, cut to the blocks centred in its core."""
-    from dataclasses import replace as _replace
-
-    from core.dense import dense_displacement
-
-    d = dense_displacement(*epochs, resolution, config)
-    g = d.dz.grid
-    x0, y0, x1, y1 = g.bounds
-    cx = x0 + (np.arange(g.ncols) + 0.5) * g.res
-    cy = y1 - (np.arange(g.nrows) + 0.5) * g.res
-    west, south, east, north = tile.core
-    inside = ((cy >= south) & (cy < north))[:, None] & ((cx >= west) & (cx < east))[None, :]
-    return _replace(d, **{k: Raster(np.where(inside, getattr(d, k).values, np.nan), g)
-                          for k in ("z1", "z2", "dz")})
-
-
-def _subset(nodes: NodeGrid, which: np.ndarray) -> NodeGrid:
-    return NodeGrid(nodes.ix[which], nodes.iy[which], nodes.spacing, nodes.origin, nodes.crs)
-
-
-@dataclass(frozen=True)
-class TileTask:
-    """A tile as it travels to a worker: everything but the model."""
-
-    tile: Tile
-    nodes: NodeGrid
-    sources: tuple
     config: PipelineConfig
-    dense: float | None = None
 
-    def rasters(self, progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The window's raw ``uni`` of each epoch (``progress`` as for the sources)."""
-        return tuple(s.window(self.tile.window, progress) for s in self.sources)
-
-    def run(self, model, device, progress: Progress) -> TileResult:
-        """Read the window of each epoch and process the tile (:func:`process_tile`)."""
-        progress.step(0.0, f"Reading tile {self.tile.index + 1}")
-        t0 = time.perf_counter()
-        rasters = self.rasters(progress.sub(0.0, 0.0))
-        seconds = time.perf_counter() - t0
-        result = process_tile(self.tile, self.nodes, rasters, self.config, model, device,
-                              progress, self.dense)
-        result.seconds["read_windows"] = seconds
-        return result
-
-    def detached(self) -> TileTask:
-        """This task with in-memory sources cut to its window, to send to a worker."""
-        sources = tuple(MemorySource(s.window(self.tile.window), self.tile.window)
-                        if isinstance(s, MemorySource) else s for s in self.sources)
-        return TileTask(self.tile, self.nodes, sources, self.config, self.dense)
-
-
-def tile_tasks(tiles: list[Tile], nodes: NodeGrid, sources, config: PipelineConfig,
-               dense: float | None = None) -> list[TileTask]:
-    """One task per tile, carrying its own nodes."""
-    return [TileTask(t, _subset(nodes, t.nodes), tuple(sources), config, dense) for t in tiles]
+    def run(self, model, device, progress: Progress):
+        """Process the tile with ``model`` on ``device``; the result goes back to the caller."""
 
 
 # Worker-process state: the model, loaded once per process, and the cancel flag.
@@ -550,7 +315,7 @@ def _init_worker(model_path: str, config: PipelineConfig, threads: int | None,
                  cancel_event) -> None:
     import torch
 
-    from core.pipeline import load_model
+    from core.inference import load_model
 
     if threads is not None:
         torch.set_num_threads(threads)
@@ -566,14 +331,14 @@ def _worker_model(model_path: str, config: PipelineConfig, threads: int | None):
     return _WORKER["model"], _WORKER["device"]
 
 
-def _run_in_worker(task: TileTask) -> TileResult:
+def _run_in_worker(task: TileJob):
     cancel = _WORKER.get("cancel")
     progress = Progress.of(None, cancel.is_set if cancel is not None else None)
     return task.run(_WORKER["model"], _WORKER["device"], progress)
 
 
-def _run_on_dask(task: TileTask, model_path: str, threads: int | None,
-                 cancel_name: str) -> TileResult:
+def _run_on_dask(task: TileJob, model_path: str, threads: int | None,
+                 cancel_name: str):
     from distributed import Variable
 
     flag = Variable(cancel_name)
@@ -585,9 +350,8 @@ def _run_on_dask(task: TileTask, model_path: str, threads: int | None,
     return task.run(model, device, Progress.of(None, cancelled))
 
 
-def run_tiles(tasks: list[TileTask], tiling: Tiling, progress: Progress, *,
-              model=None, device=None, model_path: Path | None = None,
-              on_result: Callable[[TileResult], None] | None = None) -> list[TileResult]:
+def run_tiles(tasks: list[TileJob], tiling: Tiling, progress: Progress, *,
+              model=None, device=None, model_path: Path | None = None) -> list:
     """Run tile tasks serially, in worker processes, or on Dask.
 
     Serial runs use ``model`` on ``device``; parallel runs load the
@@ -615,7 +379,7 @@ def _report(progress: Progress, done: int, total: int) -> None:
     progress.step(done / total, f"U-Net: {done} of {total} tiles done")
 
 
-def _run_processes(tasks, workers: int, progress: Progress, model_path) -> list[TileResult]:
+def _run_processes(tasks, workers: int, progress: Progress, model_path) -> list:
     import multiprocessing
 
     # spawn: a forked child would inherit torch's thread pools in an unusable state.
@@ -661,7 +425,7 @@ def _dask_client(tiling: Tiling):
             f"cannot reach the Dask scheduler at {tiling.scheduler!r}: {exc}") from None
 
 
-def _run_dask(tasks, tiling: Tiling, progress: Progress, model_path) -> list[TileResult]:
+def _run_dask(tasks, tiling: Tiling, progress: Progress, model_path) -> list:
     import uuid
 
     from distributed import Variable, as_completed
@@ -689,62 +453,3 @@ def _run_dask(tasks, tiling: Tiling, progress: Progress, model_path) -> list[Til
         client.close()
         if cluster is not None:
             cluster.close()
-
-
-def merge(results: list[TileResult], n_nodes: int, config: PipelineConfig):
-    """Node-ordered ``cells`` and per-epoch ``(uni, correction, log_variance, epistemic)`` arrays.
-
-    ``epistemic`` is ``None`` when the run made no test-time passes.
-    """
-    side = config.output_cells ** 2
-    cells = [np.zeros(n_nodes, dtype=np.int64) for _ in range(2)]
-    arrays = [[np.full((n_nodes, side), np.nan, dtype=dt)
-               for dt in (np.float64, np.float32, np.float32, np.float32)] for _ in range(2)]
-    seen = np.zeros(n_nodes, dtype=bool)
-    for r in results:
-        if seen[r.nodes].any():
-            raise ParameterError(f"tile {r.index} repeats nodes of another tile")
-        seen[r.nodes] = True
-        for e in range(2):
-            cells[e][r.nodes] = r.cells[e]
-            arrays[e][0][r.nodes] = r.uni[e]
-            arrays[e][1][r.nodes] = r.correction[e]
-            arrays[e][2][r.nodes] = r.log_variance[e]
-            if r.epistemic[e] is not None:
-                arrays[e][3][r.nodes] = r.epistemic[e]
-    if config.epistemic == "none":
-        for a in arrays:
-            a[3] = None
-    return tuple(cells), tuple(tuple(a) for a in arrays)
-
-
-def merge_dense(results: list[TileResult], grid: GridSpec, region_geometry):
-    """The tiles' dense pieces pasted onto one R-block raster, masked to the region.
-
-    Returns a :class:`core.dense.DenseDisplacement` on the R-blocks covering
-    ``grid``, or ``None`` when no tile produced one.
-    """
-    from dataclasses import replace as _replace
-
-    import shapely
-
-    pieces = [r.dense for r in results if r.dense is not None]
-    if not pieces:
-        return None
-    res = pieces[0].dz.grid.res
-    out = GridSpec.covering(*grid.bounds, res, grid.crs)
-    values = {k: np.full(out.shape, np.nan) for k in ("z1", "z2", "dz")}
-    for p in pieces:
-        rows, cols = window_slices(out, p.dz.grid)
-        for k, v in values.items():
-            part = getattr(p, k).values
-            target = v[rows, cols]
-            np.copyto(target, part, where=np.isfinite(part))
-    x0, y0, x1, y1 = out.bounds
-    cx = x0 + (np.arange(out.ncols) + 0.5) * res
-    cy = y1 - (np.arange(out.nrows) + 0.5) * res
-    xx, yy = np.meshgrid(cx, cy)
-    inside = shapely.contains_xy(region_geometry, xx, yy)
-    return _replace(pieces[0], **{k: Raster(np.where(inside, v, np.nan), out)
-                                  for k, v in values.items()})
-

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.config import PipelineConfig
+from core.config import PipelineConfig, is_count, is_number
 from core.errors import EmptyDataError, ModelError, ParameterError
 from core.progress import CancelCheck, Progress, ProgressCallback
 
@@ -109,14 +109,16 @@ class TrainingConfig:
 
     def __post_init__(self) -> None:
         for name in ("learning_rate", "drop_factor", "validation_spacing", "epsilon"):
-            if not getattr(self, name) > 0:
-                raise ParameterError(f"{name} must be positive, got {getattr(self, name)!r}")
+            value = getattr(self, name)
+            if not (is_number(value) and math.isfinite(value) and value > 0):
+                raise ParameterError(f"{name} must be a positive number, got {value!r}")
         for name in ("drop_period", "batch_size", "max_epochs", "validation_frequency",
                      "patience", "crops_per_image", "max_redraws", "base_width", "crop_cells"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value > 0):
+            if not (is_count(value) and value > 0):
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
-        if self.l2 < 0 or not 0 < self.squared_gradient_decay < 1:
+        if not (is_number(self.l2) and is_number(self.squared_gradient_decay)
+                and self.l2 >= 0 and 0 < self.squared_gradient_decay < 1):
             raise ParameterError(
                 f"l2 must be >= 0 and squared_gradient_decay in (0, 1), got {self.l2!r} and "
                 f"{self.squared_gradient_decay!r}")
@@ -171,27 +173,31 @@ def image_settings(config: PipelineConfig) -> dict:
     return {name: getattr(config, name) for name in IMAGE_PARAMETERS}
 
 
-def image_from_rasters(uni: np.ndarray, reference: np.ndarray, config: PipelineConfig,
+def image_from_rasters(uni, reference: np.ndarray, config: PipelineConfig,
                        name: str, support: np.ndarray | None = None) -> TrainingImage:
-    """Build a training image from a cleaned, inpainted ``uni`` and a reference ground.
+    """Build a training image from a raw ``uni`` and a reference ground.
+
+    The input is made exactly as inference makes it
+    (:func:`core.smoothing.network_input`); the target is the cleaned ``uni``
+    minus the reference.
 
     Parameters
     ----------
-    uni : ndarray
-        ``uni`` after outlier removal and inpainting (no ``NaN``).
+    uni : Raster
+        Lowest point per cell, ``NaN`` where empty.
     reference : ndarray
         Reference ground on the same cells; ``NaN`` where unknown.
     config : PipelineConfig
-        Gaussian parameters.
     name : str
     support : ndarray of bool, optional
         Cells with data; input outside it is set to ``NaN`` so crops there are
         redrawn.
     """
-    from core.smoothing import hdgauss
+    from core.smoothing import network_input
 
-    x = hdgauss(uni, config)
-    target = (np.asarray(uni, dtype=np.float64) - reference).astype(np.float32)
+    prepared = network_input(uni, config)
+    x = prepared.hdgauss
+    target = (np.asarray(prepared.clean.values, dtype=np.float64) - reference).astype(np.float32)
     if support is not None:
         x = np.where(support, x, np.float32(np.nan))
     return TrainingImage(x, target, name)
@@ -221,17 +227,15 @@ def image_from_points(points, ground, bounds, config: PipelineConfig,
     """
     from core.grid import GridSpec
     from core.gridding import grid_lowest
-    from core.outliers import remove_outliers
 
     grid = GridSpec.covering(*bounds, config.cell_size, align=config.sparse_cell)
     uni = grid_lowest([points], grid)
-    clean = remove_outliers(uni.z, config).uni.values
     cols = (grid.col0 + np.arange(grid.ncols) + 0.5) * grid.res
     rows = (grid.row0 - np.arange(grid.nrows) + 0.5) * grid.res
     cx, cy = np.meshgrid(cols, rows)
     reference = ground(cx.ravel(), cy.ravel()).reshape(grid.shape)
     inside = (cx >= bounds[0]) & (cx <= bounds[2]) & (cy >= bounds[1]) & (cy <= bounds[3])
-    return image_from_rasters(clean, reference, config, name, inside)
+    return image_from_rasters(uni.z, reference, config, name, inside)
 
 
 def _scene_images(args) -> list[TrainingImage]:

@@ -126,6 +126,28 @@ def window(qtbot, settings, dialogs):
     w.vm.shutdown()
 
 
+@pytest.fixture
+def ran(qtbot, window, bare_pair, zero_model):
+    """The window after a U-Net run on the bare pair's 25 nodes (5 m apart) at ulim 20 cm.
+
+    ``zero_model`` predicts no correction and u = 0.1 m, so every node is
+    determined with dz = -0.30 m.
+    """
+    from conftest import BARE
+
+    vm = window.vm
+    x0, y0 = BARE.origin
+    window.open_epoch(1, bare_pair["epoch1"])
+    window.open_epoch(2, bare_pair["epoch2"])
+    vm.set_region_vertices([(x0, y0), (x0 + 20, y0), (x0 + 20, y0 + 20), (x0, y0 + 20)])
+    vm.set_spacing(5.0)
+    vm.set_model(zero_model)
+    with qtbot.waitSignal(vm.run_job.finished, timeout=60_000):
+        assert vm.start_run()
+    assert len(vm.display.nodes) == 25
+    return window
+
+
 def wait_previews(qtbot, vm, timeout=20_000):
     """Wait until every opened epoch has its terrain preview."""
     qtbot.waitUntil(lambda: all(vm.epoch(i) is None or vm.epoch(i).preview is not None

@@ -180,3 +180,22 @@ def test_the_worker_gives_the_in_process_classification(box_scene, tmp_path, mon
     direct = np.load(tmp_path / "direct.npy")
     assert direct.sum() > 0.5 * x.size
     np.testing.assert_array_equal(via_worker, direct)
+
+
+def test_the_result_does_not_depend_on_the_callers_openmp_threads(monkeypatch):
+    """The package's parallel cloth update races; the worker runs it on one thread.
+
+    On this scene two threads used to keep other ground points than one.
+    """
+    from dataclasses import replace
+
+    from core.synthetic import Scene, SceneSpec
+
+    x, y, z = Scene(SceneSpec.random(5, size=12.0, margin=3.0)).points(2)
+    params = replace(CSFParams(), rigidness=1)
+    masks = []
+    for threads in ("2", "1", "2"):
+        monkeypatch.setenv("OMP_NUM_THREADS", threads)
+        masks.append(csf_ground(x, y, z, params))
+    assert masks[0].sum() > 1000
+    assert all(np.array_equal(masks[0], m) for m in masks[1:])

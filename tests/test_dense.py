@@ -44,7 +44,7 @@ def _raster(dx: int, dy: int, nrows: int, ncols: int) -> Raster:
 
 @pytest.fixture(scope="module")
 def model():
-    """A random 4-wide U-Net, channels_last as :func:`core.pipeline.load_model` makes it.
+    """A random 4-wide U-Net, channels_last as :func:`core.inference.load_model` makes it.
 
     (With a contiguous model, PyTorch's reference kernels for channels_last
     inputs vary with the batch size, so the patches would not be bitwise.)

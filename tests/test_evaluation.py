@@ -17,8 +17,8 @@ from rasterio.crs import CRS as RioCRS
 from app.evaluate_cmd import add_parser, run
 from core.config import PipelineConfig
 from core.displacement import baseline_displacement
-from core.errors import (CRSError, EmptyDataError, InputFileError, MissingFileError,
-                         OutputError, ParameterError)
+from core.errors import (CRSError, EmptyDataError, InputContentError, InputFileError,
+                         MissingFileError, OutputError, ParameterError)
 from core import figures
 from core.evaluation import (CLASS_NO_REFERENCE, CLASS_UNDETERMINED, EvaluationConfig, Metrics,
                              Reference, Variant, classify, compute_metrics,
@@ -328,11 +328,12 @@ def test_reference_csv_by_position(tmp_path, three_nodes):
 
 
 @pytest.mark.parametrize("header, rows, error, words", [
-    (["node", "value"], [["10_20", "0.1"]], InputFileError, "found: node, value"),
-    (["x", "dz_m"], [["100", "0.1"]], InputFileError, "found: x, dz_m"),
-    (["node_id", "dz_m"], [["10_20", "ten cm"]], InputFileError, "'ten cm'"),
-    (["node_id", "dz_m"], [["10_20", "0.1"], ["10_20", "0.2"]], InputFileError, "one reference"),
-    (["node_id", "dz_m"], [["10_20", "0.1", "extra"]], InputFileError, "3 fields"),
+    (["node", "value"], [["10_20", "0.1"]], InputContentError, "found: node, value"),
+    (["x", "dz_m"], [["100", "0.1"]], InputContentError, "found: x, dz_m"),
+    (["node_id", "dz_m"], [["10_20", "ten cm"]], InputContentError, "'ten cm'"),
+    (["node_id", "dz_m"], [["10_20", "0.1"], ["10_20", "0.2"]], InputContentError,
+     "one reference"),
+    (["node_id", "dz_m"], [["10_20", "0.1", "extra"]], InputContentError, "3 fields"),
 ])
 def test_bad_reference_csv(tmp_path, three_nodes, header, rows, error, words):
     path = _write_csv(tmp_path / "ref.csv", header, rows)
@@ -344,10 +345,10 @@ def test_missing_and_empty_reference_csv(tmp_path, three_nodes):
     with pytest.raises(MissingFileError, match="does not exist"):
         reference_from_csv(tmp_path / "nope.csv", three_nodes)
     (tmp_path / "empty.csv").write_text("")
-    with pytest.raises(InputFileError, match="empty"):
+    with pytest.raises(InputContentError, match="empty"):
         reference_from_csv(tmp_path / "empty.csv", three_nodes)
     (tmp_path / "latin1.csv").write_bytes(b"node_id,dz_m\n10_20,\xe9\n")
-    with pytest.raises(InputFileError, match="cannot read"):
+    with pytest.raises(InputContentError, match="not UTF-8"):
         reference_from_csv(tmp_path / "latin1.csv", three_nodes)
 
 
@@ -396,7 +397,7 @@ def test_read_result_refuses_broken_folders(tmp_path):
     record = json.loads((folder / "run.json").read_text())
     record["parameters"]["node_spacing"] = 5.0
     (folder / "run.json").write_text(json.dumps(record))
-    with pytest.raises(InputFileError, match="lattice"):
+    with pytest.raises(InputContentError, match="lattice"):
         read_result(folder)
     (folder / "run.json").unlink()
     with pytest.raises(MissingFileError, match="run.json"):

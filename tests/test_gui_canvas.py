@@ -149,8 +149,8 @@ def test_dots_look_exactly_like_pyqtgraph_scatter_items(qtbot):
     """The node layer paints the same pixels as one ScatterPlotItem per colour would."""
     import pyqtgraph as pg
 
-    from app.gui.canvas import (CLASS_COLOURS, DOT_OUTLINE, DOT_SIZE, UNDETERMINED_COLOUR,
-                                NodeLayer)
+    from app.gui.canvas import (CLASS_COLOURS, DOT_OUTLINE, DOT_SIZE, RING_FILL, RING_PEN,
+                                RING_SYMBOL, NodeLayer)
 
     configure_pyqtgraph()
     rng = np.random.default_rng(5)
@@ -169,9 +169,9 @@ def test_dots_look_exactly_like_pyqtgraph_scatter_items(qtbot):
                                  list(CLASS_COLOURS), np.maximum(classes, 0))
         else:
             hollow = classes < 0
-            plot.addItem(pg.ScatterPlotItem(x[hollow], y[hollow], size=DOT_SIZE,
-                                            pen=pg.mkPen(UNDETERMINED_COLOUR, width=1.5),
-                                            brush=pg.mkBrush(None)))
+            plot.addItem(pg.ScatterPlotItem(x[hollow], y[hollow], symbol=RING_SYMBOL,
+                                            size=DOT_SIZE, pen=pg.mkPen(*RING_PEN, width=1),
+                                            brush=pg.mkBrush(*RING_FILL)))
             for k, rgb in enumerate(CLASS_COLOURS):
                 plot.addItem(pg.ScatterPlotItem(x[classes == k], y[classes == k], size=DOT_SIZE,
                                                 pen=pg.mkPen(*DOT_OUTLINE), brush=pg.mkBrush(*rgb)))

@@ -184,3 +184,54 @@ def test_the_crs_reaches_the_run_and_the_project(qtbot, window, crs_less_pair, t
         assert other.vm.result_stale
     finally:
         other.vm.shutdown()
+
+
+def _plain(label) -> str:
+    from PySide6.QtGui import QTextDocument
+
+    doc = QTextDocument()
+    doc.setHtml(label.text())
+    return doc.toPlainText()
+
+
+def test_a_region_beside_the_data_says_which_nodes_have_data(qtbot, window, bare_pair):
+    """A region 1 km off the data: counted, drawn as rings, and one click brings it into view."""
+    from gui_conftest import wait_previews
+
+    vm, canvas, panel = window.vm, window.canvas, window.run_panel
+    window.open_epoch(1, bare_pair["epoch1"])
+    window.open_epoch(2, bare_pair["epoch2"])
+    far = X0 + 1000.0
+    vm.set_region_vertices([(far, Y0), (far + 20, Y0), (far + 20, Y0 + 20), (far, Y0 + 20)])
+    n = len(vm.nodes)
+    # at once, from the header extents
+    assert (f"{n} nodes inside the region; 0 with data in epoch 1, 0 in epoch 2"
+            in _plain(panel.nodes_label))
+    wait_previews(qtbot, vm)
+    assert (f"{n} nodes inside the region; 0 with data in epoch 1, 0 in epoch 2"
+            in _plain(panel.nodes_label))
+    assert "Rings: nodes without data" in _plain(panel.nodes_label)
+    qtbot.waitUntil(lambda: canvas.nodes.view is not None and canvas.nodes.view.x.size == n)
+    assert canvas.nodes.counts() == (n, [0])          # all hollow, no crosses
+
+    panel.zoom_region.click()
+    (x0, x1), (y0, y1) = canvas.getPlotItem().vb.viewRange()
+    assert x0 <= far and far + 20 <= x1 and y0 <= Y0 and Y0 + 20 <= y1
+    assert x1 - x0 < 100                               # the region fills the view
+
+    # a region over the data's east edge: the nodes east of the points have none
+    xmax = vm.epoch(1).info.bounds[3]
+    vm.set_spacing(5.0)
+    vm.set_region_vertices([(X0 + 10, Y0), (xmax + 15, Y0), (xmax + 15, Y0 + 10),
+                            (X0 + 10, Y0 + 10)])
+    inside = vm.nodes.x + 0.5 < xmax                   # square wholly over the points
+    outside = vm.nodes.x - 0.5 > xmax + 1.0            # square clear of them
+    assert inside.any() and outside.any()
+    has = vm.nodes_with_data()
+    for i in (1, 2):
+        assert has[i][inside].all() and not has[i][outside].any()
+    k = int(np.count_nonzero(has[1]))
+    assert (f"{len(vm.nodes)} nodes inside the region; {k} with data in epoch 1, "
+            f"{int(np.count_nonzero(has[2]))} in epoch 2" in _plain(panel.nodes_label))
+    qtbot.waitUntil(lambda: canvas.nodes.view.x.size == len(vm.nodes))
+    assert canvas.nodes.counts() == (len(vm.nodes) - k, [k])

@@ -191,8 +191,9 @@ def test_hovering_a_node_shows_its_figures(qtbot, window):
     qtbot.waitUntil(lambda: window.node_info.text() != "")
     text = window.node_info.text()
     node = vm.display.nodes.ids[37]
-    assert text.startswith(f"node {node}: z1 10.000 m, z2 11.000 m, dz 100.0 cm")
-    assert "cells 400/400 of 400" in text and text.endswith(", ok")
+    assert text == (f"node {node}: dz 100.0 cm, ok; z1 10.000 m, z2 11.000 m; 5 cm cells with "
+                    "points 400 and 400 of 400; points in the median 1 and 1")
+    assert canvas.toolTip() == f"node {node}: dz 100.0 cm, ok"
 
 
 def test_a_slider_drag_filters_only_the_latest_display(qtbot, ran):

@@ -8,7 +8,7 @@ import dataclasses
 from core.comparison import compare, default_variants
 from core.config import PipelineConfig
 from core.displacement import rethreshold
-from core.errors import InputFileError, MissingFileError, OutputError, ParameterError
+from core.errors import InputContentError, MissingFileError, OutputError, ParameterError
 from core.pipeline import run
 from core.postfilter import IQRParams
 from core.session import (SavedComparison, load_comparison, load_result, save_comparison,
@@ -65,11 +65,11 @@ def test_unreadable_files_are_refused(tmp_path):
         load_result(tmp_path / "none.npz")
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"PK\x03\x04 not really a zip")
-    with pytest.raises(InputFileError):
+    with pytest.raises(InputContentError):
         load_result(junk)
     other = tmp_path / "other.npz"
     np.savez(other, meta=np.array('{"format": "something else", "version": 1}'))
-    with pytest.raises(InputFileError, match="expected a subsidence-result"):
+    with pytest.raises(InputContentError, match="expected a subsidence-result"):
         load_result(other)
 
 
@@ -145,11 +145,11 @@ def test_unreadable_comparisons_are_refused(tmp_path, unet_result):
     with pytest.raises(MissingFileError):
         load_comparison(tmp_path / "none.npz")
     result = save_result(tmp_path / "r.npz", unet_result)
-    with pytest.raises(InputFileError, match="expected a subsidence-comparison"):
+    with pytest.raises(InputContentError, match="expected a subsidence-comparison"):
         load_comparison(result)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"PK\x03\x04 not really a zip")
-    with pytest.raises(InputFileError):
+    with pytest.raises(InputContentError):
         load_comparison(junk)
 
 

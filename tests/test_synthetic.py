@@ -113,3 +113,32 @@ def test_random_specs_of_version_3_span_tall_closed_canopies():
         SceneSpec(roads=-1)
     with pytest.raises(ParameterError, match="matching"):
         SceneSpec(matching=2.0)
+
+
+def test_random_specs_without_relief_files_are_those_of_version_3():
+    from dataclasses import asdict
+
+    spec = SceneSpec.random(3, size=10.0, margin=2.0)
+    assert spec == SceneSpec.random(3, size=10.0, margin=2.0, relief_files=())
+    # Values drawn by generator version 3 before real relief existed.
+    assert (spec.density, spec.relief, spec.max_slope) == (
+        447.0945128558176, 0.7319655884072596, 0.07813016747566746)
+    scene = Scene(spec)
+    x, y, z = scene.points(1)
+    assert x.size == 86461 and scene.relief is None
+    assert float(z.sum()) == pytest.approx(21019463.286808968, rel=1e-13, abs=0)
+    assert float(scene.ground(x, y, 2).sum()) == pytest.approx(21003493.279477164, rel=1e-13,
+                                                               abs=0)
+    fields = asdict(spec)
+    assert fields["relief_file"] is None and fields["relief_scale"] == 1.0
+
+
+def test_relief_fields_are_checked():
+    with pytest.raises(ParameterError, match="relief_offset"):
+        SceneSpec(relief_offset=(0.5, 1.5))
+    with pytest.raises(ParameterError, match="relief_scale"):
+        SceneSpec(relief_scale=0.0)
+    with pytest.raises(ParameterError, match="relief share"):
+        SceneSpec.random(1, relief_files=("a.laz",), relief_share=2.0)
+    # JSON gives lists back; the spec keeps tuples (and stays hashable).
+    assert hash(SceneSpec(relief_file="a.laz", relief_offset=[0.1, 0.2]))

@@ -6,10 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core import pipeline
+from core import memory, pipeline
 from core.config import PipelineConfig
+from core.correction import unet_step, unet_tiles
 from core.errors import CancelledError, OutputError, ParameterError
 from core.grid import GridSpec
+from core.inference import load_model
 from core.gridding import UniAccumulator
 from core.nodes import NodeSquares
 from core.synthetic import SceneSpec, write_scene
@@ -47,7 +49,8 @@ def assert_same_nodes(a, b, atol=1e-6):
 
 
 def test_tiles_partition_the_nodes_and_windows_hold_their_patches(scene):
-    infos, epochs, region, nodes, grid = _checked(scene)
+    checked = _checked(scene)
+    nodes, grid = checked.nodes, checked.grid
     tiles = plan_tiles(nodes, grid, CONFIG, tile_size=20.0)
     assert len(tiles) > 1
     owners = np.concatenate([t.nodes for t in tiles])
@@ -72,7 +75,8 @@ def pipeline_subset(nodes, which):
 
 
 def test_one_tile_without_a_size_covers_the_whole_grid(scene):
-    infos, epochs, region, nodes, grid = _checked(scene)
+    checked = _checked(scene)
+    nodes, grid = checked.nodes, checked.grid
     (tile,) = plan_tiles(nodes, grid, CONFIG, tile_size=None)
     assert tile.window == grid and tile.nodes.size == len(nodes)
 
@@ -81,11 +85,10 @@ def test_in_memory_tiles_give_the_untiled_result(scene):
     checked = _checked(scene)
     prep = pipeline.prepare(checked, CONFIG, collect=None, progress=pipeline.Progress(),
                             timer=pipeline.Timer())
-    loaded, device = pipeline.load_model(None, CONFIG)
-    whole = pipeline.unet_step(prep, CONFIG, loaded, device, pipeline.Progress(),
-                               pipeline.Timer())
-    out = pipeline.unet_tiles(prep, CONFIG, loaded, device, pipeline.Progress(),
-                              pipeline.Timer(), Tiling(tile_size=20.0))
+    loaded, device = load_model(None, CONFIG)
+    whole = unet_step(prep, CONFIG, loaded, device, pipeline.Progress(), pipeline.Timer())
+    out = unet_tiles(prep, CONFIG, loaded, device, pipeline.Progress(), pipeline.Timer(),
+                     Tiling(tile_size=20.0))
     tiled = out.displacement
     assert out.tiling["tiles"] > 1
     assert (whole.status == "ok").sum() >= 9
@@ -309,7 +312,7 @@ def test_tiles_too_large_for_memory_are_refused_before_any_point_is_read(bare_pa
     for module, name in ((gridding, "cloud_cells"), (reading, "read_points"),
                          (reading, "read_records")):
         monkeypatch.setattr(module, name, no_reading)
-    monkeypatch.setattr(pipeline, "_available_memory", lambda: 10 * 2**20)
+    monkeypatch.setattr(memory, "available_memory", lambda: 10 * 2**20)
     with pytest.raises(ParameterError, match="2 parallel tiles need .* fewer --workers"):
         pipeline.run(bare_pair["epoch1"], bare_pair["epoch2"], bare_pair["region"], CONFIG,
                      tiling=Tiling(tile_size=10.0, workers=2, scratch=tmp_path))
@@ -417,9 +420,9 @@ def test_peak_memory_is_the_run_s_own_not_its_parent_s():
     import subprocess
     import sys
 
-    from core.tiling import peak_rss
+    from core.memory import peak_rss
 
-    code = "from core.tiling import peak_rss; print(peak_rss())"
+    code = "from core.memory import peak_rss; print(peak_rss())"
     ballast = np.ones(400 * 2**20 // 8)  # 400 MiB resident in this process
     child = int(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                                text=True).stdout)

@@ -40,6 +40,7 @@ def _squares(n: int = 3) -> tuple[np.ndarray, NodeSquares]:
 
 def test_tta_runs_the_eight_grid_frames_and_none_one():
     assert frames("tta") == tuple(range(8)) and frames("none") == (0,)
+    assert frames("tta4") == (0, 1, 2, 3)
     with pytest.raises(ParameterError, match="epistemic"):
         PipelineConfig(epistemic="ensemble")
 
@@ -153,7 +154,7 @@ def test_calibrate_finds_the_factor_of_an_overconfident_network():
     targets = (0.2 * rng.normal(size=(6, 20, 20))).astype(np.float32)   # errors of σ 0.2 m
     targets[0, 0, 0] = 9.0                        # beyond the 5 m limit: left out
     record = calibrate(model, crops, targets, 5.0)
-    assert set(record) == {"none", "tta"}
+    assert set(record) == {"none", "tta4", "tta"}
     for r in record.values():
         assert r["cells"] == 6 * 400 - 1
         assert r["u_scale"] == pytest.approx(2.0, rel=0.1)

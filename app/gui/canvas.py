@@ -14,7 +14,7 @@ while a mouse button is down, so panning and vertex drags never wait for it.
 
 Nodes are one :class:`DotsItem`: every dot takes one of a few styles (a
 palette of error classes, or a continuous map cut into :data:`COLOUR_STEPS`
-steps, plus hollow grey), each rendered once, and the dots are painted from
+steps, plus rings), each rendered once, and the dots are painted from
 those sprites in a single ``drawPixmapFragments`` call, as pyqtgraph's own
 scatter item paints. Restyling 10 000 dots for a ``ulim`` slider move is then
 a few numpy operations (0.4 ms in ``bench/gui_slider.py``); ``ScatterPlotItem``
@@ -32,20 +32,32 @@ import pyqtgraph as pg
 import shiboken6
 from pyqtgraph.graphicsItems.ScatterPlotItem import renderSymbol
 from PySide6.QtCore import QPoint, QPointF, QRectF, Qt, QTimer, Signal
-from PySide6.QtGui import QColor, QImage, QKeyEvent, QMouseEvent, QPainter, QPixmap
+from PySide6.QtGui import (QColor, QImage, QKeyEvent, QMouseEvent, QPainter, QPainterPath,
+                           QPixmap)
 
-from app.gui.nodeview import NodeView
+from app.gui.nodeview import CLASS_NAMES, UNDETERMINED_NAME, NodeView
 
 #: Steps of the continuous colour maps (odd, so zero displacement has its own step).
 COLOUR_STEPS = 17
 DISPLACEMENT_MAP = "CET-D1A"      # diverging blue-white-red
 UNCERTAINTY_MAP = "viridis"
 ELEVATION_MAP = "CET-L8"
-CLASS_NAMES = ("≤ 15 cm", "15–30 cm", "30–45 cm", "> 45 cm")
 #: The paper's Figure 5 colours of the error classes: green, yellow, orange, red.
 CLASS_COLOURS = ((0, 160, 0), (255, 215, 0), (255, 140, 0), (220, 0, 0))
-UNDETERMINED_COLOUR = (128, 128, 128)
 DOT_SIZE = 9
+#: Undetermined nodes (and planned ones without data): a white ring between two dark lines,
+#: which shows on dark and light terrain alike and lets the terrain show through its middle.
+RING_SYMBOL = QPainterPath()
+RING_SYMBOL.addEllipse(QRectF(-0.5, -0.5, 1.0, 1.0))
+RING_SYMBOL.addEllipse(QRectF(-0.28, -0.28, 0.56, 0.56))
+RING_PEN, RING_FILL = (20, 20, 20), (255, 255, 255)
+#: Stacking on the map: terrain, region (exterior, holes), nodes above the region's vertex
+#: handles (a corner node stays visible), the region being drawn, the scale bar.
+Z_TERRAIN, Z_REGION, Z_HOLES, Z_NODES, Z_DRAFT, Z_SCALE = -10, 15, 16, 17, 20, 30
+#: Gap between the legend and the map's edge (px).
+LEGEND_MARGIN = 10
+#: The legend finds a free corner again this long after the view stopped moving (ms).
+LEGEND_PLACE_MS = 150
 #: Outline of filled dots, and the planned-grid crosses' outline and fill.
 DOT_OUTLINE = (40, 40, 40, 160)
 PLANNED_PEN, PLANNED_FILL, PLANNED_SIZE = (30, 30, 30), (100, 100, 150), 5
@@ -115,6 +127,19 @@ def _canonical_parts(parts) -> list[list[np.ndarray]]:
         holes = sorted(rings[1:], key=lambda r: tuple(np.round(r[0], 6)) if r.size else ())
         out.append([rings[0], *holes])
     return sorted(out, key=lambda p: tuple(np.round(p[0][0], 6)) if p[0].size else ())
+
+
+class _Legend(pg.LegendItem):
+    """The error-class legend; once the user has dragged it, it stays where it was put."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.placed_by_user = False
+
+    def mouseDragEvent(self, ev) -> None:  # noqa: N802 (pyqtgraph's name)
+        super().mouseDragEvent(ev)
+        if ev.isAccepted():
+            self.placed_by_user = True
 
 
 class RingROI(pg.PolyLineROI):
@@ -267,7 +292,8 @@ class DotsItem(pg.GraphicsObject):
 
 
 class NodeLayer:
-    """The node dots: coloured, hollow grey (undetermined), or the planned grid's crosses.
+    """The node dots: coloured, rings (undetermined, or planned without data), or the
+    planned grid's crosses.
 
     Pens and brushes are made once per colour and reused, so a recolouring
     that keeps the palette (every ``ulim`` step) never renders sprites again.
@@ -276,10 +302,10 @@ class NodeLayer:
     def __init__(self, plot: pg.PlotItem, size: int = DOT_SIZE) -> None:
         self._size = size
         self._dots = DotsItem()
-        self._dots.setZValue(10)
+        self._dots.setZValue(Z_NODES)
         plot.addItem(self._dots)
         self._outline = pg.mkPen(*DOT_OUTLINE)
-        self._hollow = ("o", size, pg.mkPen(UNDETERMINED_COLOUR, width=1.5), pg.mkBrush(None))
+        self._hollow = (RING_SYMBOL, size, pg.mkPen(*RING_PEN, width=1), pg.mkBrush(*RING_FILL))
         self._planned = ("+", PLANNED_SIZE, pg.mkPen(*PLANNED_PEN), pg.mkBrush(*PLANNED_FILL))
         self._filled: dict[tuple[int, int, int], tuple] = {}
         self.view: NodeView | None = None
@@ -297,15 +323,15 @@ class NodeLayer:
         if view is None:
             self._dots.set_dots(np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int16), ())
         elif view.mode == "planned":
-            self._dots.set_dots(view.x, view.y, np.zeros(view.x.size, dtype=np.int16),
-                                (self._planned,))
+            self._dots.set_dots(view.x, view.y, view.determined.astype(np.int16),
+                                (self._hollow, self._planned))
         else:
             style = np.where(view.determined, np.asarray(index) + 1, 0)
             self._dots.set_dots(view.x, view.y, style,
                                 (self._hollow, *(self._style(c) for c in colours)))
 
     def counts(self) -> tuple[int, list[int]]:
-        """Dots drawn: hollow (or planned) ones, and filled ones per colour."""
+        """Dots drawn: hollow ones, and filled ones per colour (or planned crosses)."""
         c = self._dots.counts()
         return (int(c[0]) if c.size else 0), [int(v) for v in c[1:]]
 
@@ -350,32 +376,42 @@ class MapCanvas(pg.PlotWidget):
         plot.hideButtons()
         self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
         self.setAcceptDrops(False)        # drops go to the main window
-        self.setToolTip("Scroll to zoom, drag to pan. Draw a region with the Draw tool; "
-                        "drag a vertex to move it, click an edge to add one, right-click a "
-                        "vertex to remove it, right-click inside a part to remove the part.")
+        # Help on request (Shift+F1), not as a tooltip: hovering a node shows that node.
+        self.setWhatsThis("Scroll to zoom, drag to pan. Draw a region with the Draw tool; "
+                          "drag a vertex to move it, click an edge to add one, right-click a "
+                          "vertex to remove it, right-click inside a part to remove the part.")
 
         self._terrain = pg.ImageItem(axisOrder="row-major")
-        self._terrain.setZValue(-10)
+        self._terrain.setZValue(Z_TERRAIN)
         plot.addItem(self._terrain)
         self._rois: list[RingROI] = []
         self._draft = pg.PlotDataItem(pen=pg.mkPen(*REGION_PEN, width=2,
                                                    style=Qt.PenStyle.DashLine),
                                       symbol="o", symbolSize=6, symbolBrush=REGION_PEN)
-        self._draft.setZValue(20)
+        self._draft.setZValue(Z_DRAFT)
         plot.addItem(self._draft)
+        # The segment from the last vertex to the cursor while a region is drawn.
+        self._rubber = pg.PlotDataItem(pen=pg.mkPen(*REGION_PEN, width=1,
+                                                    style=Qt.PenStyle.DashLine))
+        self._rubber.setZValue(Z_DRAFT)
+        plot.addItem(self._rubber)
         self._drawing = False
         self._draft_points: list[tuple[float, float]] = []
 
         self.nodes = NodeLayer(plot)
-        self._legend = pg.LegendItem(offset=(10, 10), labelTextSize="9pt",
-                                     brush=pg.mkBrush(255, 255, 255, 220), pen="k")
+        self._legend = _Legend(offset=(LEGEND_MARGIN, LEGEND_MARGIN), labelTextSize="9pt",
+                               brush=pg.mkBrush(255, 255, 255, 220), pen="k")
         self._legend.setParentItem(plot.vb)
         self._legend.hide()
         self._legend_samples = [pg.ScatterPlotItem(size=DOT_SIZE, brush=_brush(c),
                                                    pen=pg.mkPen(40, 40, 40))
                                 for c in CLASS_COLOURS]
         self._legend_samples.append(pg.ScatterPlotItem(
-            size=DOT_SIZE, brush=pg.mkBrush(None), pen=pg.mkPen(UNDETERMINED_COLOUR, width=1.5)))
+            symbol=RING_SYMBOL, size=DOT_SIZE, brush=pg.mkBrush(*RING_FILL),
+            pen=pg.mkPen(*RING_PEN, width=1)))
+        self._legend_timer = QTimer(self, singleShot=True, interval=LEGEND_PLACE_MS)
+        self._legend_timer.timeout.connect(self._place_legend)
+        plot.vb.sigRangeChanged.connect(lambda *_: self._legend_timer.start())
         self._colour_bar = pg.ColorBarItem(values=(-1, 1), colorMap=DISPLACEMENT_MAP,
                                            interactive=False, width=14, colorMapMenu=False)
         plot.layout.addItem(self._colour_bar, 2, 5)
@@ -383,7 +419,7 @@ class MapCanvas(pg.PlotWidget):
         self._colour_bar_map = DISPLACEMENT_MAP
         self._scale_bar = AutoScaleBar()
         self._scale_bar.setParentItem(plot.vb)
-        self._scale_bar.setZValue(30)
+        self._scale_bar.setZValue(Z_SCALE)
 
         self._edit_timer = QTimer(self, singleShot=True, interval=EDIT_INTERVAL_MS)
         self._edit_timer.timeout.connect(self._emit_edit)
@@ -460,9 +496,36 @@ class MapCanvas(pg.PlotWidget):
         self._colour_bar.axis.setLabel(view.title)
         self._colour_bar.show()
 
+    def _place_legend(self) -> None:
+        """Put the legend in the corner of the map where it hides the fewest nodes.
+
+        Tried in the order top left, top right, bottom left (the scale bar has the
+        bottom right); a legend the user moved stays put.
+        """
+        legend, view, plot = self._legend, self.nodes.view, self.getPlotItem()
+        if legend.placed_by_user or not legend.isVisible() or view is None or plot is None:
+            return          # (no plot: the widget was closed while the timer ran)
+        vb = plot.vb
+        box = vb.boundingRect()
+        size = legend.boundingRect().size()
+        # Node positions in the view box's pixels (the view maps axis-parallel).
+        origin, unit = vb.mapFromView(QPointF(0.0, 0.0)), vb.mapFromView(QPointF(1.0, 1.0))
+        px = origin.x() + (unit.x() - origin.x()) * view.x
+        py = origin.y() + (unit.y() - origin.y()) * view.y
+        m = LEGEND_MARGIN
+        corners = (((0, 0), (0, 0), (m, m), box.left() + m, box.top() + m),
+                   ((1, 0), (1, 0), (-m, m), box.right() - m - size.width(), box.top() + m),
+                   ((0, 1), (0, 1), (m, -m), box.left() + m,
+                    box.bottom() - m - size.height()))
+        hidden = [int(np.count_nonzero((px >= left) & (px <= left + size.width())
+                                       & (py >= top) & (py <= top + size.height())))
+                  for *_, left, top in corners]
+        item, parent, offset, *_ = corners[int(np.argmin(hidden))]
+        legend.anchor(item, parent, offset)
+
     def _show_legend(self, view: NodeView) -> None:
         labels = [f"{name}: {n}" for name, n in zip(CLASS_NAMES, view.class_counts)]
-        labels.append(f"undetermined: {view.n_undetermined}")
+        labels.append(f"{UNDETERMINED_NAME}: {view.n_undetermined}")
         if len(self._legend.items) != len(labels):
             self._legend.clear()
             for sample, label in zip(self._legend_samples, labels):
@@ -471,6 +534,7 @@ class MapCanvas(pg.PlotWidget):
             for (_, label_item), text in zip(self._legend.items, labels):
                 label_item.setText(text)
         self._legend.show()
+        self._place_legend()
 
     def legend_texts(self) -> list[str]:
         """The legend's entries as shown (empty when hidden)."""
@@ -491,7 +555,7 @@ class MapCanvas(pg.PlotWidget):
         for k, rings in enumerate(parts):
             for j, ring in enumerate(rings):
                 roi = RingROI(ring, k, j)
-                roi.setZValue(16 if j else 15)      # holes above their exterior, for the menu
+                roi.setZValue(Z_HOLES if j else Z_REGION)   # holes above, for their menu
                 roi.sigRegionChanged.connect(lambda: self._edit_timer.start())
                 roi.sigRegionChangeFinished.connect(self._emit_edit)
                 roi.sigRemoveRequested.connect(self._remove_requested)
@@ -567,6 +631,7 @@ class MapCanvas(pg.PlotWidget):
         self._drawing = False
         self._draft_points = []
         self._draft.clear()
+        self._rubber.clear()
         self.unsetCursor()
         self.drawingChanged.emit(False)
 
@@ -577,6 +642,27 @@ class MapCanvas(pg.PlotWidget):
         self._draft_points.append((x, y))
         xs, ys = zip(*self._draft_points)
         self._draft.setData(list(xs), list(ys))
+        self.move_rubber_band(x, y)
+
+    def move_rubber_band(self, x: float, y: float) -> None:
+        """Stretch the segment from the last vertex drawn to ``(x, y)`` (the cursor).
+
+        From the second vertex on it runs back to the first too, showing the
+        polygon a double-click would close.
+        """
+        if not (self._drawing and self._draft_points):
+            self._rubber.clear()
+            return
+        ends = [self._draft_points[-1], (x, y)]
+        if len(self._draft_points) > 1:
+            ends.append(self._draft_points[0])
+        xs, ys = zip(*ends)
+        self._rubber.setData(list(xs), list(ys))
+
+    def rubber_band(self) -> list[tuple[float, float]]:
+        """The rubber band's vertices as drawn (empty when there is none)."""
+        xs, ys = self._rubber.getData()
+        return [] if xs is None else list(zip(xs.tolist(), ys.tolist()))
 
     def finish_drawing(self) -> None:
         """Close the polygon being drawn and report it (needs three vertices)."""
@@ -597,6 +683,7 @@ class MapCanvas(pg.PlotWidget):
                 self._draft.setData(list(xs), list(ys))
             else:
                 self._draft.clear()
+            self._rubber.clear()          # until the cursor moves again
         else:
             super().keyPressEvent(event)
 
@@ -618,6 +705,8 @@ class MapCanvas(pg.PlotWidget):
             return
         p = self._view_pos(scene_pos)
         self.cursorMoved.emit(p.x(), p.y())
+        if self._drawing:
+            self.move_rubber_band(p.x(), p.y())
         if self._buttons_down:
             return          # panning or dragging a vertex: no node picking
         self._hover_pos = (p.x(), p.y())
@@ -668,7 +757,7 @@ class SmallMaps(pg.GraphicsLayoutWidget):
     """Error-class maps of several variants side by side, as the paper's Figures 5 and 7.
 
     One small plot per variant, :data:`SMALL_MAP_COLUMNS` to a row, all on the
-    same extent, with the nodes in the class colours (hollow grey:
+    same extent, with the nodes in the class colours (rings:
     undetermined) and the variant as title (method, then parameters). The maps
     do not pan or zoom; a click on one reports its label.
 

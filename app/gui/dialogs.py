@@ -21,9 +21,21 @@ from PySide6.QtWidgets import QApplication, QMessageBox, QWidget
 log = logging.getLogger(__name__)
 
 
+def refocus(parent: QWidget | None) -> None:
+    """Make ``parent``'s window active again after a dialog over it has closed.
+
+    Without a window manager (and under some), no window is active once a
+    dialog has gone, and the window's keyboard shortcuts (Ctrl+S) would do
+    nothing until the user clicked into it.
+    """
+    if parent is not None and QApplication.activeModalWidget() is None:
+        parent.window().activateWindow()
+
+
 def show_error(parent: QWidget | None, title: str, message: str) -> None:
     """A modal error dialog with the engine's message."""
     QMessageBox.critical(parent, title, message)
+    refocus(parent)
 
 
 def ask(parent: QWidget | None, title: str, question: str) -> bool:
@@ -31,15 +43,18 @@ def ask(parent: QWidget | None, title: str, question: str) -> bool:
     answer = QMessageBox.question(parent, title, question,
                                   QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No,
                                   QMessageBox.StandardButton.No)
+    refocus(parent)
     return answer == QMessageBox.StandardButton.Yes
 
 
 def ask_save(parent: QWidget | None, question: str) -> QMessageBox.StandardButton:
     """Save / Discard / Cancel; returns the button chosen."""
-    return QMessageBox.question(
+    answer = QMessageBox.question(
         parent, "Unsaved changes", question,
         QMessageBox.StandardButton.Save | QMessageBox.StandardButton.Discard
         | QMessageBox.StandardButton.Cancel, QMessageBox.StandardButton.Save)
+    refocus(parent)
+    return answer
 
 
 def choose(parent: QWidget | None, title: str, question: str, options: list[str]) -> int | None:
@@ -49,6 +64,7 @@ def choose(parent: QWidget | None, title: str, question: str, options: list[str]
     buttons = [box.addButton(text, QMessageBox.ButtonRole.AcceptRole) for text in options]
     box.setDefaultButton(buttons[0])
     box.exec()
+    refocus(parent)
     clicked = box.clickedButton()
     return buttons.index(clicked) if clicked in buttons else None
 
@@ -64,6 +80,7 @@ def show_crash(parent: QWidget | None, details: str, log_path: Path | None) -> N
     box.setDetailedText(details)
     box.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
     box.exec()
+    refocus(parent)
 
 
 class CrashReporter(QObject):

@@ -140,9 +140,12 @@ class MainWindow(QMainWindow):
         action = QAction(text, self)
         if shortcut is not None:
             action.setShortcut(QKeySequence(shortcut))
-        action.setToolTip(f"{tip or text} ({QKeySequence(shortcut).toString()})" if shortcut
-                          else tip or text)
-        action.setStatusTip(tip or text)
+            # Any window of the program: a floating dock, or the window a dialog gave back.
+            action.setShortcutContext(Qt.ShortcutContext.ApplicationShortcut)
+        words = tip or text.replace("&", "")        # "&" marks the menu's access key only
+        action.setToolTip(f"{words} ({QKeySequence(shortcut).toString()})" if shortcut
+                          else words)
+        action.setStatusTip(words)
         action.setCheckable(checkable)
         action.triggered.connect(slot)
         return action
@@ -179,6 +182,8 @@ class MainWindow(QMainWindow):
         self.act_model = a("Choose &model…", self.choose_model_dialog, "Ctrl+M",
                            "Choose a U-Net checkpoint")
         self.act_zoom = a("&Zoom to data", self.zoom_to_data, "Ctrl+0")
+        self.act_zoom_region = a("Zoom to &region", self.zoom_to_region, "Ctrl+9",
+                                 "Show the whole region on the map")
         self.act_compare = a("Co&mpare methods", self.start_comparison, "F6",
                              "Run the paper's method comparison and rank it with TOPSIS")
         self.act_reset_layout = a("&Reset layout", self.reset_layout, None,
@@ -202,6 +207,7 @@ class MainWindow(QMainWindow):
             menu.addAction(act)
         menu = self.menuBar().addMenu("&View")
         menu.addAction(self.act_zoom)
+        menu.addAction(self.act_zoom_region)
         for dock in (self.data_dock, self.run_dock, self.stats_dock, self.compare_dock):
             menu.addAction(dock.toggleViewAction())
         menu.addSeparator()
@@ -222,15 +228,18 @@ class MainWindow(QMainWindow):
         vm.backgroundProgress.connect(
             lambda f, msg: self.statusBar().showMessage(f"{msg} ({f * 100:.0f} %)", 3000))
         vm.regionChanged.connect(self._draw_region)
-        for signal in (vm.nodesChanged, vm.resultChanged, vm.displayChanged):
+        for signal in (vm.nodesChanged, vm.resultChanged, vm.displayChanged, vm.previewChanged,
+                       vm.epochChanged):
             signal.connect(self._nodes_timer.start)
         vm.terrainChanged.connect(self._draw_terrain)
         vm.epochChanged.connect(self._epoch_opened)
         vm.dirtyChanged.connect(self._update_title)
         vm.projectPathChanged.connect(self._update_title)
         vm.runBusyChanged.connect(self._run_busy)
+        vm.compareBusyChanged.connect(lambda busy: self.act_compare.setEnabled(not busy))
         vm.run_job.finished.connect(self._result_arrived)
         self.run_panel.drawRequested.connect(self.toggle_drawing)
+        self.run_panel.zoomRegionRequested.connect(self.zoom_to_region)
         self.run_panel.loadRegionRequested.connect(self.load_region_dialog)
         self.run_panel.saveRegionRequested.connect(self.save_region_dialog)
         self.run_panel.modelBrowseRequested.connect(self.choose_model_dialog)
@@ -280,9 +289,14 @@ class MainWindow(QMainWindow):
         if bounds is not None:
             self.canvas.zoom_to(bounds)
 
+    def zoom_to_region(self) -> None:
+        """Fit the view to the region."""
+        if self.vm.region is not None:
+            self.canvas.zoom_to(self.vm.region.geometry.bounds)
+
     def _run_busy(self, busy: bool) -> None:
         self.act_cancel.setEnabled(busy)
-        self.act_run.setText("&Restart" if busy else "&Run")
+        self.act_run.setEnabled(not busy)
 
     def _result_arrived(self, _result) -> None:
         if self.vm.display is not None and not self.vm.result_stale:
@@ -299,10 +313,11 @@ class MainWindow(QMainWindow):
 
     def _hover(self, i: int) -> None:
         self.node_info.setText(self.vm.node_details(i) if i >= 0 else "")
+        self.canvas.setToolTip(self.vm.node_tooltip(i) if i >= 0 else "")
 
     def _click(self, i: int) -> None:
         if i >= 0:
-            QToolTip.showText(QCursor.pos(), self.vm.node_details(i).replace(", ", "\n"),
+            QToolTip.showText(QCursor.pos(), self.vm.node_details(i).replace("; ", "\n"),
                               self.canvas)
 
     # ------------------------------------------------------------------ settings
@@ -431,8 +446,27 @@ class MainWindow(QMainWindow):
         else:
             self.open_paths([path])
 
+    def _remembered(self, key: str) -> Path | None:
+        value = self.settings.value(f"folders/{key}")
+        return Path(value) if value and Path(value).is_dir() else None
+
     def _folder(self, key: str) -> str:
-        return str(self.settings.value(f"folders/{key}", str(Path.home())))
+        """Where a dialog of ``key`` opens: the folder the user last worked in for it.
+
+        Projects and exports open in the project's folder; the others where that
+        kind of file last came from. Until then, the epochs' or the project's
+        folder, and the home folder only when there is neither.
+        """
+        vm = self.vm
+        project = vm.project_path.parent if vm.project_path else None
+        epochs = next((vm.epoch(i).path.parent for i in (1, 2) if vm.epoch(i)), None)
+        if key in ("projects", "out"):
+            order = (project, self._remembered(key), epochs)
+        elif key == "clouds":
+            order = (self._remembered(key), epochs, project)
+        else:
+            order = (self._remembered(key), project, epochs)
+        return str(next((p for p in order if p is not None and p.is_dir()), Path.home()))
 
     def _set_folder(self, key: str, path: str | Path) -> None:
         p = Path(path)
@@ -442,6 +476,7 @@ class MainWindow(QMainWindow):
 
     def _pick_open(self, title: str, key: str, filters: str) -> str | None:
         path, _ = QFileDialog.getOpenFileName(self, title, self._folder(key), filters)
+        dialogs.refocus(self)
         if not path:
             return None
         self._set_folder(key, path)
@@ -451,10 +486,31 @@ class MainWindow(QMainWindow):
         path, _ = QFileDialog.getSaveFileName(
             self, title, str(Path(self._folder(key)) / default_name), filters,
             options=QFileDialog.Option.DontConfirmOverwrite)
+        dialogs.refocus(self)
         if not path:
             return None
         self._set_folder(key, path)
         return Path(path)
+
+    def _pick_folder(self, title: str) -> Path | None:
+        """Ask for an export folder; one the dialog merely opened in must be confirmed.
+
+        A bare Enter accepts the folder a folder dialog shows, so an export
+        there is taken only if the user exported there before or says so.
+        """
+        start = self._folder("out")
+        folder = QFileDialog.getExistingDirectory(self, title, start)
+        dialogs.refocus(self)
+        if not folder:
+            return None
+        folder = Path(folder)
+        if folder == Path(start) and folder != self._remembered("out") and not dialogs.ask(
+                self, "Export here?", f"Write the files into {folder}?\n\nThe dialog opened "
+                                      "in this folder; choose No to pick another one (the "
+                                      "dialog can also create a new folder)."):
+            return None
+        self._set_folder("out", folder)
+        return folder
 
     def _may_replace(self, paths: list[Path]) -> bool | None:
         """``False`` when nothing exists, ``True`` when the user agrees to replace, else ``None``."""
@@ -477,6 +533,7 @@ class MainWindow(QMainWindow):
         ok = self.vm.open_epoch(i, path)
         if ok:
             self._remember(path, "cloud")
+            self._set_folder("clouds", path)
         return ok
 
     def _epoch_slot(self, name: str) -> int | None:
@@ -621,6 +678,7 @@ class MainWindow(QMainWindow):
         ok = self.vm.open_project(path)
         if ok:
             self._remember(path, "project")
+            self._set_folder("projects", path)
             self.zoom_to_data()
         return ok
 
@@ -651,9 +709,8 @@ class MainWindow(QMainWindow):
         if self.vm.display is None:
             dialogs.show_error(self, "Nothing to export", "Run the computation first.")
             return
-        folder = QFileDialog.getExistingDirectory(self, "Export results to", self._folder("out"))
-        if folder:
-            self._set_folder("out", folder)
+        folder = self._pick_folder("Export results to")
+        if folder is not None:
             self.export_results(folder)
 
     def export_results(self, folder: str | Path) -> list[Path]:
@@ -707,10 +764,8 @@ class MainWindow(QMainWindow):
         if self.vm.compare_result is None:
             dialogs.show_error(self, "Nothing to export", "Run the comparison first.")
             return
-        folder = QFileDialog.getExistingDirectory(self, "Write the comparison to",
-                                                  self._folder("out"))
-        if folder:
-            self._set_folder("out", folder)
+        folder = self._pick_folder("Write the comparison to")
+        if folder is not None:
             self.export_comparison(folder)
 
     def export_comparison(self, folder: str | Path) -> bool:

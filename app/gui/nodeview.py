@@ -12,8 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.displacement import Displacement
-from core.evaluation import Evaluation
+from core.evaluation import CLASS_NO_REFERENCE, CLASS_UNDETERMINED, Evaluation
 
+#: Error classes as the legend and the CSV export name them (the paper's 15/30/45 cm edges).
+CLASS_NAMES = ("≤ 15 cm", "15–30 cm", "30–45 cm", "> 45 cm")
+UNDETERMINED_NAME, NO_REFERENCE_NAME = "undetermined", "no reference"
 #: Colourings a user can pick; ``auto`` is error classes with a reference, else displacement.
 COLOUR_MODES = ("auto", "displacement", "uncertainty", "error")
 #: Lower bound of the colour range (m), so a flat result does not blow noise up.
@@ -34,7 +37,7 @@ class NodeView:
         ``"planned"`` (a grid before a run), ``"error"``, ``"displacement"`` or
         ``"uncertainty"``.
     determined : ndarray of bool
-        Nodes drawn filled; the others are drawn hollow and grey.
+        Nodes drawn filled; the others are drawn as rings.
     values : ndarray or None
         ``dz`` or the uncertainty (m) for the continuous modes.
     levels : (float, float) or None
@@ -59,13 +62,24 @@ class NodeView:
 
     @property
     def n_undetermined(self) -> int:
-        """Nodes drawn hollow."""
+        """Nodes drawn as rings."""
         return int(self.determined.size - np.count_nonzero(self.determined))
 
 
-def planned(x: np.ndarray, y: np.ndarray) -> NodeView:
-    """The node grid before (or without) a matching result."""
-    return NodeView(x, y, "planned", np.ones(x.shape, dtype=bool), title="Nodes")
+def class_names(classes: np.ndarray) -> list[str]:
+    """Each node's error class in words (:data:`CLASS_NAMES`, undetermined, no reference)."""
+    words = {CLASS_UNDETERMINED: UNDETERMINED_NAME, CLASS_NO_REFERENCE: NO_REFERENCE_NAME}
+    return [CLASS_NAMES[c] if c >= 0 else words[c] for c in np.asarray(classes).tolist()]
+
+
+def planned(x: np.ndarray, y: np.ndarray, has_data: np.ndarray | None = None) -> NodeView:
+    """The node grid before (or without) a matching result.
+
+    Nodes where ``has_data`` is false (no points of an epoch near them) are
+    drawn as rings, as undetermined ones are; all are crosses when it is omitted.
+    """
+    determined = np.ones(x.shape, dtype=bool) if has_data is None else np.asarray(has_data)
+    return NodeView(x, y, "planned", determined, title="Nodes")
 
 
 def node_uncertainty(d: Displacement) -> np.ndarray:

@@ -10,13 +10,14 @@ echo back as user edits.
 
 from __future__ import annotations
 
+import html
 import math
 import os
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QSignalBlocker, Qt, QTimer, Signal
-from PySide6.QtGui import QPainter, QPen
+from PySide6.QtCore import QRect, QSignalBlocker, QSize, Qt, QTimer, QUrl, Signal
+from PySide6.QtGui import QDesktopServices, QPainter, QPalette, QPen
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox,
                                QHBoxLayout, QHeaderView, QLabel, QLineEdit, QProgressBar,
                                QPushButton, QSizePolicy, QSlider, QSpinBox, QStyle,
@@ -27,16 +28,19 @@ from app.gui.canvas import SmallMaps
 from app.gui.statistics import error_histogram, histogram
 from app.gui.viewmodel import COMPARE_METHODS, REFERENCE_NONE, REFERENCE_ZERO, ViewModel
 
-#: ``ulim`` slider range and the paper's three values (cm).
+#: ``ulim`` range of the spin box, of the slider (where the paper's three values can be told
+#: apart on a narrow panel), and the paper's values (cm).
 ULIM_RANGE_CM = (1, 100)
+ULIM_SLIDER_RANGE_CM = (1, 50)
 ULIM_MARKS_CM = (15, 20, 25)
 #: Slider moves are applied at most once per event-loop pass, the latest value winning.
 ULIM_COALESCE_MS = 0
 #: Processes for the comparison's ground filters: at least two, so that they never run in
 #: the window's process (CSF holds Python's GIL for its whole run and would freeze the UI).
 DEFAULT_COMPARE_WORKERS = max(2, min(4, os.cpu_count() or 1))
-#: Least width of an origin spin box (px).
-ORIGIN_SPIN_WIDTH = 90
+#: Least width of an origin spin box and of a post-filter window or step box (px).
+ORIGIN_SPIN_WIDTH = 80
+PF_SPIN_WIDTH = 70
 COMPARE_METHOD_NAMES = {"none": "w/o filtering", "unet": "U-Net", "smrf": "SMRF",
                         "csf": "CSF", "atin": "ATIN"}
 
@@ -89,16 +93,28 @@ def _ranking_table() -> QTableWidget:
 
 
 class UlimSlider(QSlider):
-    """A horizontal slider in centimetres with tick marks at the paper's 15/20/25 cm."""
+    """A horizontal slider in centimetres with labelled marks at the paper's 15/20/25 cm."""
 
     def __init__(self, parent=None) -> None:
         super().__init__(Qt.Orientation.Horizontal, parent)
-        self.setRange(*ULIM_RANGE_CM)
+        self.setRange(*ULIM_SLIDER_RANGE_CM)
         self.setPageStep(5)
-        self.setMinimumHeight(28)
 
-    def paintEvent(self, event) -> None:  # noqa: N802 (Qt's name)
-        super().paintEvent(event)
+    def _label_height(self) -> int:
+        return self.fontMetrics().height()
+
+    def sizeHint(self) -> QSize:  # noqa: N802 (Qt's name)
+        size = super().sizeHint()
+        return QSize(size.width(), size.height() + self._label_height() + 4)
+
+    def initStyleOption(self, option: QStyleOptionSlider) -> None:  # noqa: N802 (Qt's name)
+        # Groove and handle in the upper part (for painting and for the mouse alike), the
+        # marks' labels below them.
+        super().initStyleOption(option)
+        option.rect = self.rect().adjusted(0, 0, 0, -self._label_height() - 4)
+
+    def mark_positions(self) -> list[tuple[int, int]]:
+        """``(cm, x)`` of each mark, ``x`` in the widget's pixels."""
         opt = QStyleOptionSlider()
         self.initStyleOption(opt)
         groove = self.style().subControlRect(QStyle.ComplexControl.CC_Slider, opt,
@@ -106,16 +122,50 @@ class UlimSlider(QSlider):
         handle = self.style().subControlRect(QStyle.ComplexControl.CC_Slider, opt,
                                              QStyle.SubControl.SC_SliderHandle, self)
         span = groove.width() - handle.width()
+        return [(mark, int(groove.x() + handle.width() / 2 + QStyle.sliderPositionFromValue(
+            self.minimum(), self.maximum(), mark, span))) for mark in ULIM_MARKS_CM]
+
+    def paintEvent(self, event) -> None:  # noqa: N802 (Qt's name)
+        super().paintEvent(event)
+        label = self._label_height()
+        bottom = self.height() - label - 4
         painter = QPainter(self)
         painter.setPen(QPen(Qt.GlobalColor.darkRed, 2))
-        for mark in ULIM_MARKS_CM:
-            x = groove.x() + handle.width() / 2 + QStyle.sliderPositionFromValue(
-                self.minimum(), self.maximum(), mark, span)
-            painter.drawLine(int(x), self.height() - 7, int(x), self.height() - 1)
+        for _, x in self.mark_positions():
+            painter.drawLine(x, bottom - 6, x, bottom)
+        painter.setPen(self.palette().color(QPalette.ColorRole.WindowText))
+        for mark, x in self.mark_positions():
+            painter.drawText(QRect(x - 20, bottom + 2, 40, label),
+                             Qt.AlignmentFlag.AlignHCenter | Qt.AlignmentFlag.AlignTop, str(mark))
         painter.end()
 
 
-class DataPanel(QWidget):
+class CountAxis(pg.AxisItem):
+    """An axis of counts: ticks on whole numbers only, labelled without decimals."""
+
+    def tickSpacing(self, minVal, maxVal, size):  # noqa: N802, N803 (pyqtgraph's names)
+        levels = [(spacing, offset) for spacing, offset in super().tickSpacing(minVal, maxVal,
+                                                                                size)
+                  if spacing >= 1 and float(spacing).is_integer()]
+        return levels or [(1.0, 0.0)]
+
+    def tickStrings(self, values, scale, spacing):  # noqa: N802 (pyqtgraph's name)
+        return [f"{round(v * scale):d}" for v in values]
+
+
+class _Panel(QWidget):
+    """A side panel that asks its scroll area only for the height its controls need.
+
+    A scroll area gives a resizable widget the height it prefers for the width,
+    and the plots and tables prefer far more than they need: on a 768-pixel
+    screen that meant a scroll bar though every control fitted.
+    """
+
+    def heightForWidth(self, width: int) -> int:  # noqa: N802 (Qt's name)
+        return self.layout().totalMinimumHeightForWidth(width)
+
+
+class DataPanel(_Panel):
     """Epoch header facts, the working CRS and the terrain layer choice.
 
     Signals
@@ -195,9 +245,12 @@ class DataPanel(QWidget):
         if e is None:
             self._facts[i].setText("Not opened")
             return
-        rows = "".join(f"<tr><td><b>{k}</b>&nbsp;</td><td>{v}</td></tr>" for k, v in e.facts())
-        state = "terrain shown" if e.preview is not None else "gridding the terrain…"
-        self._facts[i].setText(f"<table>{rows}</table><i>{state}</i>")
+        rows = "".join(f"<tr><td><b>{k}</b>&nbsp;</td><td>{html.escape(v)}</td></tr>"
+                       for k, v in e.facts())
+        # Tight rows, and a line only while the terrain is still coming: the panel must fit
+        # a 768-pixel screen with both epochs open.
+        state = "" if e.preview is not None else "<i>gridding the terrain…</i>"
+        self._facts[i].setText(f"<table cellspacing='0' cellpadding='0'>{rows}</table>{state}")
 
     def _crs_entered(self) -> None:
         self.vm.set_crs_override(self.crs_edit.text())
@@ -231,17 +284,18 @@ class DataPanel(QWidget):
         return doc.toPlainText()
 
 
-class RunPanel(QWidget):
+class RunPanel(_Panel):
     """Region, node grid, method and model, the run itself, ``ulim``, reference and colouring.
 
     Signals
     -------
-    drawRequested(), loadRegionRequested(), saveRegionRequested()
+    drawRequested(), zoomRegionRequested(), loadRegionRequested(), saveRegionRequested()
     modelBrowseRequested(), referenceBrowseRequested()
         Requests that need a file dialog or the canvas.
     """
 
     drawRequested = Signal()
+    zoomRegionRequested = Signal()
     loadRegionRequested = Signal()
     saveRegionRequested = Signal()
     modelBrowseRequested = Signal()
@@ -255,7 +309,13 @@ class RunPanel(QWidget):
         region = QGroupBox("Region")
         rl = QVBoxLayout(region)
         self.region_label = _wrap(QLabel("No region"))
-        rl.addWidget(self.region_label)
+        self.zoom_region = QToolButton(text="Zoom", toolTip="Show the whole region on the map "
+                                                            "(Ctrl+9)")
+        self.zoom_region.clicked.connect(self.zoomRegionRequested)
+        label_row = QHBoxLayout()
+        label_row.addWidget(self.region_label, 1)
+        label_row.addWidget(self.zoom_region, 0, Qt.AlignmentFlag.AlignTop)
+        rl.addLayout(label_row)
         row = QHBoxLayout()
         for text, tip, signal in (
                 ("Draw", "Click vertices on the map, double-click to close (D)",
@@ -280,21 +340,23 @@ class RunPanel(QWidget):
                                       suffix=" m", value=vm.spacing)
         self.spacing.setToolTip("Distance between nodes (a multiple of 5 cm; at least the 1 m "
                                 "node square)")
-        self.custom_origin = QCheckBox("Custom origin")
-        self.custom_origin.setToolTip("Anchor the lattice at a point of your own; by default "
-                                      "nodes sit at multiples of the spacing")
+        self.custom_origin = QCheckBox("Origin")
+        self.custom_origin.setToolTip("Anchor the lattice at a point of your own (X, Y); by "
+                                      "default nodes sit at multiples of the spacing")
         self.origin_x = QDoubleSpinBox(decimals=2, minimum=-1e8, maximum=1e8, singleStep=0.05)
         self.origin_y = QDoubleSpinBox(decimals=2, minimum=-1e8, maximum=1e8, singleStep=0.05)
+        # One full-width row (label and fields never wrap apart on a narrow dock).
         origin = QHBoxLayout()
+        origin.addWidget(self.custom_origin)
         for w in (self.origin_x, self.origin_y):
             w.setEnabled(False)
             # Their range (±1e8 m) would otherwise widen the whole panel.
             w.setMinimumWidth(ORIGIN_SPIN_WIDTH)
             origin.addWidget(w)
         self.nodes_label = _wrap(QLabel("No nodes"))
+        self.nodes_label.setTextFormat(Qt.TextFormat.RichText)
         gl.addRow("Spacing", self.spacing)
-        gl.addRow(self.custom_origin)
-        gl.addRow("Origin X, Y", origin)
+        gl.addRow(origin)
         gl.addRow(self.nodes_label)
         layout.addWidget(grid)
         self.spacing.valueChanged.connect(self._spacing_changed)
@@ -313,15 +375,23 @@ class RunPanel(QWidget):
         self.method.addItem("ATIN ground filter (paper defaults)", "atin")
         self.method.setToolTip("U-Net corrects vegetation with a trained network; 'none' is the "
                                "unfiltered baseline")
-        self.model = QLineEdit(readOnly=True, placeholderText="default model (not installed)")
-        self.model.setToolTip("U-Net checkpoint file (.pt)")
+        self.model = _wrap(QLabel("Reading the model…"))
+        self.model.setTextFormat(Qt.TextFormat.RichText)
+        self.model.setTextInteractionFlags(Qt.TextInteractionFlag.TextBrowserInteraction)
+        self.model.linkActivated.connect(
+            lambda link: QDesktopServices.openUrl(QUrl(link)))
         browse = QToolButton(text="Browse…", toolTip="Choose a U-Net checkpoint (Ctrl+M)")
         browse.clicked.connect(self.modelBrowseRequested)
+        self.model_default = QToolButton(text="Default",
+                                         toolTip="Use the shipped default model again")
+        self.model_default.clicked.connect(self._default_model)
         model_row = QHBoxLayout()
-        model_row.addWidget(self.model, 1)
         model_row.addWidget(browse)
+        model_row.addWidget(self.model_default)
+        model_row.addStretch(1)
         ml.addRow("Method", self.method)
         ml.addRow("Model", model_row)
+        ml.addRow(self.model)
         layout.addWidget(method)
         self.method.currentIndexChanged.connect(
             lambda: vm.set_method(self.method.currentData()))
@@ -334,13 +404,17 @@ class RunPanel(QWidget):
         self.cancel_button.setToolTip("Stop the running job (Shift+F5)")
         self.cancel_button.setEnabled(False)
         self.cancel_button.clicked.connect(vm.cancel_run)
+        self.progress = QProgressBar(minimum=0, maximum=1000, textVisible=False)
         run_row.addWidget(self.run_button)
         run_row.addWidget(self.cancel_button)
+        run_row.addWidget(self.progress, 1)
         layout.addLayout(run_row)
-        self.progress = QProgressBar(minimum=0, maximum=1000, textVisible=False)
+        # Shown only while they have something to say, so the panel fits a small screen.
         self.stage = _wrap(QLabel(""))
+        self.stage.hide()
         self.result_label = _wrap(QLabel(""))
-        layout.addWidget(self.progress)
+        self.result_label.setTextFormat(Qt.TextFormat.RichText)
+        self.result_label.hide()
         layout.addWidget(self.stage)
         layout.addWidget(self.result_label)
 
@@ -350,12 +424,13 @@ class RunPanel(QWidget):
         ulim_row = QHBoxLayout()
         self.ulim_slider = UlimSlider()
         self.ulim_slider.setToolTip("Uncertainty limit ulim: only cells with a correction "
-                                    "uncertainty below it count (marks at 15, 20, 25 cm)")
+                                    "uncertainty below it count (marks at the paper's 15, 20 "
+                                    "and 25 cm; the box beside takes up to 100 cm)")
         self.ulim_spin = QSpinBox(minimum=ULIM_RANGE_CM[0], maximum=ULIM_RANGE_CM[1],
                                   suffix=" cm")
         self.ulim_spin.setToolTip(self.ulim_slider.toolTip())
-        ulim_row.addWidget(self.ulim_slider, 1)
         ulim_row.addWidget(self.ulim_spin)
+        ulim_row.addStretch(1)
         self.reference = _compact(QComboBox())
         self.reference.addItem("No reference", REFERENCE_NONE)
         self.reference.addItem("Stable area (zero displacement)", REFERENCE_ZERO)
@@ -377,23 +452,26 @@ class RunPanel(QWidget):
         self.pf_step = QDoubleSpinBox(decimals=1, minimum=0.5, maximum=10_000.0,
                                       singleStep=1.0, suffix=" m")
         self.pf_step.setToolTip("Step of the moving window (paper: 10 m)")
-        pf_row = QHBoxLayout()
-        pf_row.addWidget(self.pf_window)
-        pf_row.addWidget(self.pf_step)
-        self.pf_state = _wrap(QLabel(""))
+        pf_row = QHBoxLayout()           # one full-width row, as the origin's
+        pf_row.addWidget(QLabel("Window, step"))
+        for w in (self.pf_window, self.pf_step):
+            w.setMinimumWidth(PF_SPIN_WIDTH)        # not as wide as their 10 km range
+            pf_row.addWidget(w)
+        self.pf_state = _wrap(QLabel("Post-filtering…"))
         vl.addRow("ulim", ulim_row)
+        vl.addRow(self.ulim_slider)         # the whole width, so its marks' labels fit
         vl.addRow("Reference", self.reference)
         vl.addRow("Colour by", self.colour)
         vl.addRow(self.postfilter)
-        vl.addRow("Window, step", pf_row)
+        vl.addRow(pf_row)
         vl.addRow(self.pf_state)
         layout.addWidget(view)
         layout.addStretch(1)
         self.postfilter.toggled.connect(self._postfilter_changed)
         self.pf_window.valueChanged.connect(self._postfilter_changed)
         self.pf_step.valueChanged.connect(self._postfilter_changed)
-        vm.postfilterBusyChanged.connect(
-            lambda busy: self.pf_state.setText("Post-filtering…" if busy else ""))
+        vl.setRowVisible(self.pf_state, False)      # a row only while the filter works
+        vm.postfilterBusyChanged.connect(lambda busy: vl.setRowVisible(self.pf_state, busy))
 
         self._ulim_timer = QTimer(self, singleShot=True, interval=ULIM_COALESCE_MS)
         self._ulim_timer.timeout.connect(self._apply_ulim)
@@ -404,14 +482,20 @@ class RunPanel(QWidget):
             lambda: vm.set_colour_by(self.colour.currentData()))
 
         vm.regionChanged.connect(self._show_region)
-        vm.nodesChanged.connect(self._show_nodes)
+        vm.regionChanged.connect(
+            lambda: self.zoom_region.setEnabled(vm.region is not None))
+        for signal in (vm.nodesChanged, vm.previewChanged, vm.epochChanged, vm.crsChanged):
+            signal.connect(self._show_nodes)
         vm.resultChanged.connect(self._show_result_state)
         vm.runBusyChanged.connect(self._busy)
         vm.runProgress.connect(self._progress)
         vm.settingsChanged.connect(self.sync)
+        vm.modelInfoChanged.connect(self._show_model)
         self.sync()
         self._show_region()
+        self.zoom_region.setEnabled(vm.region is not None)
         self._show_nodes()
+        self._show_model()
 
     # ------------------------------------------------------------------ from the view model
 
@@ -428,7 +512,6 @@ class RunPanel(QWidget):
             w.setValue(v)
             w.setEnabled(vm.origin is not None)
         self.method.setCurrentIndex(self.method.findData(vm.method))
-        self.model.setText(str(vm.model) if vm.model else "")
         cm = int(round(vm.ulim * 100))
         self.ulim_slider.setValue(cm)
         self.ulim_spin.setValue(cm)
@@ -445,19 +528,53 @@ class RunPanel(QWidget):
             w.setEnabled(vm.postfilter)
         del blockers
 
+    def _show_model(self) -> None:
+        vm = self.vm
+        info = vm.model_info
+        self.model_default.setEnabled(vm.model is not None)
+        if vm.model_problem:
+            self.model.setText(f"<span style='color:#b00'>{html.escape(vm.model_problem)}</span>")
+            self.model.setToolTip(str(vm.model) if vm.model else "")
+        elif info is None:
+            self.model.setText("Reading the model…")
+        else:
+            text = html.escape(info.summary())
+            if info.card is not None:
+                card = QUrl.fromLocalFile(str(info.card)).toString()
+                text += f" (<a href='{card}'>model card</a>)"
+            self.model.setText(text)
+            self.model.setToolTip(f"{info.path}\nsha256 {info.sha256}")
+
+    def _default_model(self) -> None:
+        self.vm.set_model(None)
+        self.vm.settingsChanged.emit()
+
     def _show_region(self) -> None:
         r = self.vm.region
         if r is None:
             self.region_label.setText("No region: draw one on the map or load a file")
             return
         source = self.vm.region_source or ""
+        # A file by its name (the whole path in the tooltip): long paths crowded the panel.
         self.region_label.setText(f"Area {r.area:,.0f} m² ({r.area / 1e4:.2f} ha), "
-                                  f"{source}")
+                                  f"{os.path.basename(source) or source}")
+        self.region_label.setToolTip(source)
 
     def _show_nodes(self) -> None:
         vm = self.vm
         if vm.nodes is not None:
-            self.nodes_label.setText(f"{len(vm.nodes):,} nodes inside the region")
+            n = len(vm.nodes)
+            text = f"{n:,} nodes inside the region"
+            data = vm.nodes_with_data()
+            counts = [(i, int(np.count_nonzero(has))) for i, has in sorted(data.items())]
+            if counts:
+                text += "; " + ", ".join(f"{c:,} with data in epoch {i}" if k == 0 else
+                                         f"{c:,} in epoch {i}"
+                                         for k, (i, c) in enumerate(counts))
+            if any(c < n for _, c in counts):
+                text += ("<br><span style='color:#b00'>Rings: nodes without data, which "
+                         "cannot be determined.</span>")
+            self.nodes_label.setText(text)
         elif vm.nodes_problem:
             self.nodes_label.setText(f"<span style='color:#b00'>{vm.nodes_problem}</span>")
         else:
@@ -465,6 +582,7 @@ class RunPanel(QWidget):
 
     def _show_result_state(self) -> None:
         vm = self.vm
+        self.result_label.setVisible(vm.result is not None)
         if vm.result is None:
             self.result_label.setText("")
         elif vm.result_stale:
@@ -477,8 +595,10 @@ class RunPanel(QWidget):
         self.ulim_spin.setEnabled(vm.result is None or vm.has_uncertainty)
 
     def _busy(self, busy: bool) -> None:
-        self.run_button.setText("Restart" if busy else "Run")
+        # One run at a time: Cancel stops it, and Run is there again.
+        self.run_button.setEnabled(not busy)
         self.cancel_button.setEnabled(busy)
+        self.stage.setVisible(busy)
         if not busy:
             self.progress.setValue(0)
             self.stage.setText("")
@@ -529,7 +649,7 @@ class RunPanel(QWidget):
             self.vm.set_reference(data)
 
 
-class StatsPanel(QWidget):
+class StatsPanel(_Panel):
     """Figures of the shown result, a histogram, and the TOPSIS comparison of variants."""
 
     def __init__(self, vm: ViewModel, parent=None) -> None:
@@ -542,7 +662,7 @@ class StatsPanel(QWidget):
         self.form = QFormLayout()
         layout.addLayout(self.form)
         self.values: dict[str, QLabel] = {}
-        self.plot = pg.PlotWidget()
+        self.plot = pg.PlotWidget(axisItems={"left": CountAxis("left")})
         self.plot.setMinimumHeight(130)
         self.plot.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
         self.plot.setMenuEnabled(False)
@@ -655,7 +775,7 @@ class StatsPanel(QWidget):
             self.compare_note.setText(f"{n} variants ranked, best first.")
 
 
-class ComparePanel(QWidget):
+class ComparePanel(_Panel):
     """The paper's comparison: which methods, run and cancel, the ranking, a variant on the map.
 
     The ranking is a table (the best variant of each method, or every variant)
@@ -744,7 +864,7 @@ class ComparePanel(QWidget):
         pl.setContentsMargins(0, 0, 0, 0)
         pl.addWidget(self.maps, 1)
         pl.addWidget(_wrap(QLabel("Best variant of each method. Errors: green ≤ 15 cm, yellow "
-                                  "15–30 cm, orange 30–45 cm, red > 45 cm; hollow grey: "
+                                  "15–30 cm, orange 30–45 cm, red > 45 cm; rings: "
                                   "undetermined. Click a map to show it on the main map.")))
         self.tabs = QTabWidget()
         self.tabs.addTab(table_page, "Table")
@@ -850,7 +970,7 @@ class ComparePanel(QWidget):
             self.note.setText("")
 
     def _busy(self, busy: bool) -> None:
-        self.run_button.setText("Restart" if busy else "Compare")
+        self.run_button.setEnabled(not busy)
         self.cancel_button.setEnabled(busy)
         if not busy:
             self.progress.setValue(0)

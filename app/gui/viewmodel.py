@@ -39,7 +39,9 @@ from PySide6.QtCore import QObject, Signal
 from PySide6.QtGui import QImage
 
 from app.gui import project as projectfile
-from app.gui.nodeview import COLOUR_MODES, NodeView, node_uncertainty, planned, result_view
+from app.gui.modelinfo import ModelInfo, read_model_info
+from app.gui.nodeview import (COLOUR_MODES, NodeView, class_names, node_uncertainty, planned,
+                              result_view)
 from app.gui.statistics import DisplacementSummary, summarize
 from app.gui.worker import JobRunner
 from core import reading
@@ -72,6 +74,8 @@ IQR_SUFFIX = " + IQR"
 GUI_CHUNK_POINTS = 250_000
 #: Nice value added to the threads of runs and comparisons (Linux), so the window stays first.
 BACKGROUND_NICENESS = 5
+#: The model card beside the shipped checkpoint.
+MODEL_CARD_NAME = "MODEL_CARD.md"
 #: Methods the comparison can sweep, in the order of the paper's tables.
 COMPARE_METHODS = ("none", "unet", "smrf", "csf", "atin")
 
@@ -106,10 +110,9 @@ class Epoch:
                 ("Format", f"LAS {info.version}, point format {info.point_format}"
                            f"{', LAZ' if info.compressed else ''}"),
                 ("CRS", describe(info.horizontal_crs)),
-                ("Vertical", describe(info.vertical_crs) if info.vertical_crs is not None
-                 else "not stated"),
-                ("Z unit", info.z_unit + (" (converted to metre)" if info.z_to_metre != 1
-                                          else "")),
+                ("Vertical", (describe(info.vertical_crs) if info.vertical_crs is not None
+                              else "not stated") + f"; Z in {info.z_unit}"
+                 + (" (converted to metre)" if info.z_to_metre != 1 else "")),
                 ("X", f"{b[0]:.2f} … {b[3]:.2f}"),
                 ("Y", f"{b[1]:.2f} … {b[4]:.2f}"),
                 ("Z", f"{b[2]:.2f} … {b[5]:.2f}"),
@@ -126,6 +129,18 @@ def _file_identity(path: str | Path | None) -> list | None:
     except OSError:
         return [str(p.resolve()), None, None]
     return [str(p.resolve()), st.st_size, st.st_mtime_ns]
+
+
+def _cm(v: float) -> str:
+    return "–" if not math.isfinite(v) else f"{v * 100:.1f} cm"
+
+
+def _m(v: float) -> str:
+    return "–" if not math.isfinite(v) else f"{v:.3f} m"
+
+
+def _wkt(crs) -> str | None:
+    return crs.to_wkt() if crs is not None else None
 
 
 class ViewModel(QObject):
@@ -176,6 +191,8 @@ class ViewModel(QObject):
         State of the comparison run.
     compareChanged()
         A comparison result arrived, was dropped or went out of date.
+    modelInfoChanged()
+        What the Model field shows changed (:attr:`model_info`, :attr:`model_problem`).
     """
 
     epochChanged = Signal(int)
@@ -201,6 +218,7 @@ class ViewModel(QObject):
     compareBusyChanged = Signal(bool)
     compareProgress = Signal(float, str)
     compareChanged = Signal()
+    modelInfoChanged = Signal()
 
     def __init__(self, parent: QObject | None = None) -> None:
         super().__init__(parent)
@@ -281,6 +299,16 @@ class ViewModel(QObject):
         self._export_job = self._background("export-comparison")
         self._export_job.finished.connect(
             lambda written: self.notice.emit(f"Comparison written: {len(written)} files"))
+        #: The checkpoint a U-Net run would use, once read; why it cannot be used, if so.
+        self.model_info: ModelInfo | None = None
+        self.model_problem: str | None = None
+        self._model_identity: list | None = None
+        self._model_job = JobRunner("model-info", self)
+        self._model_job.finished.connect(self._on_model_info)
+        self._model_job.failed.connect(self._on_model_problem)
+        self._model_job.crashed.connect(self.crashed)
+        self.settingsChanged.connect(self._refresh_model_info)
+        self._refresh_model_info()
 
     def _background(self, name: str) -> JobRunner:
         job = JobRunner(name, self)
@@ -294,7 +322,7 @@ class ViewModel(QObject):
         """Every job runner, for shutdown and tests."""
         return (self.run_job, *self._preview_jobs.values(), self._load_job, self._save_job,
                 self._demo_job, self.postfilter_job, self.compare_job, self._compare_load_job,
-                self._export_job)
+                self._export_job, self._model_job)
 
     def shutdown(self) -> None:
         """Cancel all jobs and wait for their threads (before the window goes)."""
@@ -471,7 +499,7 @@ class ViewModel(QObject):
             if e is None:
                 continue
             target = self._preview_target(i)
-            wkt = target.to_wkt() if target is not None else None
+            wkt = _wkt(target)
             if e.preview is not None and e.preview_crs == wkt:
                 continue
             e.preview, e.preview_crs = None, wkt
@@ -654,7 +682,39 @@ class ViewModel(QObject):
         path = None if path in (None, "") else Path(path)
         if path != self.model:
             self.model = path
+            self._refresh_model_info()
             self._after_input_change()
+
+    def _refresh_model_info(self) -> None:
+        """Read the chosen (or shipped) checkpoint's width and hash in the background.
+
+        Only when the file is another one or has changed since it was last read.
+        """
+        from core import pipeline
+
+        path = self.model or pipeline.DEFAULT_MODEL
+        identity = _file_identity(path)
+        if identity == self._model_identity:
+            return
+        self._model_identity = identity
+        self.model_info = self.model_problem = None
+        if self.model is None and not path.exists():
+            self.model_problem = "No default model is installed: choose a checkpoint."
+            self._model_job.cancel()
+            self.modelInfoChanged.emit()
+            return
+        shipped = self.model is None
+        card = path.parent / MODEL_CARD_NAME if shipped else None
+        self.modelInfoChanged.emit()
+        self._model_job.start(lambda progress, cancelled: read_model_info(path, shipped, card))
+
+    def _on_model_info(self, info: ModelInfo) -> None:
+        self.model_info = info
+        self.modelInfoChanged.emit()
+
+    def _on_model_problem(self, message: str) -> None:
+        self.model_problem = message
+        self.modelInfoChanged.emit()
 
     def _after_input_change(self) -> None:
         self._set_dirty()
@@ -894,30 +954,83 @@ class ViewModel(QObject):
         if self.display is not None and not self.result_stale:
             return result_view(self.display, self.evaluation, self.colour_by)
         if self.nodes is not None:
-            return planned(self.nodes.x, self.nodes.y)
+            data = list(self.nodes_with_data().values())
+            return planned(self.nodes.x, self.nodes.y,
+                           np.logical_and.reduce(data) if data else None)
         return None
 
-    def node_details(self, i: int) -> str:
-        """One node of the shown result as a line of text (``z1``, ``z2``, ``dz``, …)."""
+    def nodes_with_data(self) -> dict[int, np.ndarray]:
+        """Per opened epoch, which nodes have points of it within their 1 m square.
+
+        Read off the epoch's terrain preview (its cells under the square's
+        centre and corners), or, until the preview is ready, its header extent;
+        empty without nodes.
+        """
+        out: dict[int, np.ndarray] = {}
+        if self.nodes is None:
+            return out
+        x, y = self.nodes.x, self.nodes.y
+        half = 0.5 * self.config.output_cells * self.config.cell_size
+        for i, e in self._epochs.items():
+            if e is None:
+                continue
+            if e.preview is not None and e.preview_crs == _wkt(self._preview_target(i)):
+                grid, values = e.preview.grid, e.preview.elevation.values
+                has = np.zeros(x.shape, dtype=bool)
+                for dx, dy in ((0, 0), (-half, -half), (half, -half), (-half, half),
+                               (half, half)):
+                    row, col = grid.cell_of(x + dx, y + dy)
+                    inside = grid.contains_cells(row, col)
+                    has[inside] |= np.isfinite(values[row[inside], col[inside]])
+            else:
+                try:
+                    xmin, ymin, xmax, ymax = reading.extent_in(e.info, self.working_crs)
+                except CRSError:
+                    xmin, ymin, _, xmax, ymax, _ = e.info.bounds
+                has = ((x + half >= xmin) & (x - half <= xmax)
+                       & (y + half >= ymin) & (y - half <= ymax))
+            out[i] = has
+        return out
+
+    def _shown_node(self, i: int) -> bool:
         d = self.display
-        if d is None or self.result_stale or not 0 <= i < len(d.nodes):
+        return d is not None and not self.result_stale and 0 <= i < len(d.nodes)
+
+    def node_details(self, i: int) -> str:
+        """One node of the shown result in words, its parts separated by ``"; "``.
+
+        Its displacement and elevations, status, the 5 cm cells of its square
+        that hold points, and what entered each epoch's median: for the U-Net
+        the cells whose ``u`` is below ``ulim`` (gaps filled by interpolation
+        among them, so they can outnumber the cells with points), for the
+        other methods the points.
+        """
+        d = self.display
+        if not self._shown_node(i):
             if self.nodes is not None and 0 <= i < len(self.nodes):
                 return f"node {self.nodes.ids[i]} at {self.nodes.x[i]:.2f}, {self.nodes.y[i]:.2f}"
             return ""
-
-        def cm(v):
-            return "–" if not math.isfinite(v) else f"{v * 100:.1f} cm"
-
-        def m(v):
-            return "–" if not math.isfinite(v) else f"{v:.3f} m"
-
-        u = node_uncertainty(d)[i]
-        text = (f"node {d.nodes.ids[i]}: z1 {m(d.z1[i])}, z2 {m(d.z2[i])}, dz {cm(d.dz[i])}, "
-                f"u {cm(u)}, cells {d.cells1[i]}/{d.cells2[i]} of 400, used "
-                f"{d.used1[i]}/{d.used2[i]}, {d.status[i]}")
+        square = d.config.output_cells ** 2
+        head = f"node {d.nodes.ids[i]}: dz {_cm(d.dz[i])}, {d.status[i]}"
         if self.evaluation is not None:
-            text += f", error {cm(self.evaluation.error[i])}"
-        return text
+            head += f", error {_cm(self.evaluation.error[i])}"
+        parts = [head, f"z1 {_m(d.z1[i])}, z2 {_m(d.z2[i])}"]
+        if d.predictions is not None:
+            parts.append(f"u {_cm(node_uncertainty(d)[i])}")
+        parts.append(f"5 cm cells with points {d.cells1[i]} and {d.cells2[i]} of {square}")
+        if d.predictions is not None:
+            parts.append(f"cells in the median {d.used1[i]} and {d.used2[i]} (u < "
+                         f"{d.ulim * 100:.0f} cm, filled gaps included)")
+        else:
+            parts.append(f"points in the median {d.used1[i]} and {d.used2[i]}")
+        return "; ".join(parts)
+
+    def node_tooltip(self, i: int) -> str:
+        """A short line on node ``i`` for the map's tooltip (empty for no node)."""
+        if not self._shown_node(i):
+            return (f"node {self.nodes.ids[i]}" if self.nodes is not None
+                    and 0 <= i < len(self.nodes) else "")
+        return self.node_details(i).split("; ")[0]
 
     # ------------------------------------------------------------------ comparison
 
@@ -1153,9 +1266,15 @@ class ViewModel(QObject):
         if self.postfilter_busy:
             self.notice.emit("The post-filter is still running; export again in a moment")
             return []
+        extra = None
+        if self.evaluation is not None:
+            extra = {"error_m": ["" if not math.isfinite(e) else f"{e:.4f}"
+                                 for e in self.evaluation.error.tolist()],
+                     "error_class": class_names(self.evaluation.classes)}
         try:
             written = write_outputs(Path(folder), self.display, self.result.crs,
-                                    self._export_record(), overwrite=overwrite)
+                                    self._export_record(), overwrite=overwrite,
+                                    extra_columns=extra)
         except SubsidenceError as exc:
             self._fail("The results cannot be exported", exc)
             return []
