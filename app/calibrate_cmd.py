@@ -22,12 +22,13 @@ CALIBRATION_SEED_BASE = 4_000_000
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``calibrate`` on the CLI's subparsers."""
-    from app.console import add_quiet_flags, number
+    from app.console import add_quiet_flags, number, path_argument
 
     p = subparsers.add_parser("calibrate", help="fit a model's uncertainty factor (u_scale)",
                               description=__doc__.splitlines()[0])
     p.add_argument("model", type=Path, help="U-Net checkpoint to calibrate")
-    p.add_argument("--out", required=True, type=Path, help="calibrated checkpoint to write")
+    p.add_argument("--out", required=True, type=path_argument,
+                   help="calibrated checkpoint to write")
     p.add_argument("--scenes", type=int, default=12, help="held-out scenes (default 12)")
     p.add_argument("--scene-size", type=number, default=40.0, help="scene side (m)")
     p.add_argument("--spacing", type=number, default=5.0,

@@ -15,7 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from app.console import EXIT_ERROR, EXIT_INTERNAL, EXIT_INTERRUPTED
+from app.console import EXIT_ERROR, EXIT_INTERNAL, EXIT_INTERRUPTED, OneLineParser
 from core.errors import SubsidenceError
 
 log = logging.getLogger("subsidence.cli")
@@ -27,7 +27,7 @@ def _one_line(text: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="subsidence",
         description="Vertical ground displacement between two UAV point-cloud epochs.")
     parser.add_argument("--debug", action="store_true",
@@ -83,34 +83,48 @@ def _report_native_stderr(path: Path | None, show: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``subsidence`` script; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    native = _isolate_native_stderr()
-    previous = _interrupt_on_sigterm()
+    # Before the subcommands' imports: an interrupt there is one line too.
+    previous = _interrupt_on_signals()
     try:
-        return _dispatch(args)
+        try:
+            args = build_parser().parse_args(argv)
+        except KeyboardInterrupt:
+            print(INTERRUPTED, file=sys.stderr)
+            return EXIT_INTERRUPTED
+        native = _isolate_native_stderr()
+        try:
+            return _dispatch(args)
+        finally:
+            _report_native_stderr(native, args.debug)
     finally:
-        _report_native_stderr(native, args.debug)
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+#: What an interrupted command prints.
+INTERRUPTED = ("subsidence: interrupted (runs leave no partial output; training keeps last.pt "
+               "for --resume)")
+#: Signals that unwind like Ctrl-C: a batch system's stop or ``kill``, and a closed terminal.
+_STOP_SIGNALS = ("SIGTERM", "SIGHUP")
 
 
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def _interrupt_on_sigterm():
-    """Make SIGTERM (a batch system's stop, ``kill``) unwind like Ctrl-C.
+def _interrupt_on_signals() -> dict:
+    """Make SIGTERM and SIGHUP unwind like Ctrl-C.
 
     The run then removes its scratch files and partial outputs on the way
-    out instead of dying where it stands. Returns the previous handler, or
-    ``None`` outside the main thread, where handlers cannot be installed.
+    out instead of dying where it stands. Returns the previous handlers (none
+    outside the main thread, where handlers cannot be installed).
     """
     import threading
 
     if threading.current_thread() is not threading.main_thread():
-        return None
-    return signal.signal(signal.SIGTERM, _raise_interrupt)
+        return {}
+    return {sig: signal.signal(sig, _raise_interrupt)
+            for sig in (getattr(signal, name, None) for name in _STOP_SIGNALS) if sig is not None}
 
 
 def _dispatch(args: argparse.Namespace) -> int:
@@ -130,8 +144,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"subsidence: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
-        print("subsidence: interrupted (runs leave no partial output; training keeps last.pt "
-              "for --resume)", file=sys.stderr)
+        print(INTERRUPTED, file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # the last line of defence: one line, never a traceback
         if args.debug:

@@ -18,8 +18,32 @@ EXIT_ERROR = 2
 EXIT_INTERNAL = 1
 EXIT_INTERRUPTED = 130
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line and exit 2, like the engine's.
+
+    argparse would print the whole usage block first; a surveyor needs what was
+    wrong and where to look.
+    """
+
+    def error(self, message: str):
+        """Print ``subsidence: error: MESSAGE (see PROG --help)`` and exit 2."""
+        self.exit(EXIT_ERROR, f"subsidence: error: {message} (see {self.prog} --help)\n")
+
+
+def path_argument(text: str) -> Path:
+    """A path given on the command line: never empty (an unset shell variable)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(
+            "expected a path, got an empty name (an unset shell variable?)")
+    return Path(text)
+
+
 class ConsoleProgress:
-    """Prints a progress line on stderr when the stage changes or every few seconds."""
+    """Prints a progress line on stderr when the stage changes or every few seconds.
+
+    Best effort: when stderr cannot be written (a full disk, a closed pipe),
+    progress goes quiet and the run goes on.
+    """
 
     def __init__(self, enabled: bool, every_s: float = 2.0) -> None:
         self.enabled = enabled
@@ -33,7 +57,10 @@ class ConsoleProgress:
         stage = message.split(":")[0]
         now = time.monotonic()
         if stage != self._stage or now - self._last >= self.every_s:
-            print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr, flush=True)
+            try:
+                print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr, flush=True)
+            except (OSError, ValueError):
+                self.enabled = False
             self._stage, self._last = stage, now
 
 
@@ -56,7 +83,7 @@ def add_quiet_flags(p: argparse.ArgumentParser) -> None:
 
 def add_output_flags(p: argparse.ArgumentParser) -> None:
     """``--out`` (a folder), ``--overwrite`` and the quiet flags."""
-    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--out", required=True, type=path_argument, help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     add_quiet_flags(p)
 

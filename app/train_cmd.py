@@ -51,12 +51,13 @@ def _config_flags(p: argparse.ArgumentParser, cls) -> None:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``train`` on the CLI's subparsers."""
+    from app.console import path_argument
     from core.targets import TargetConfig
     from core.training import TrainingConfig
 
     p = subparsers.add_parser("train", help="train the U-Net on synthetic scenes and real data",
                               description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, type=Path,
+    p.add_argument("--out", required=True, type=path_argument,
                    help="folder for best.pt, last.pt, log.csv and curves.png")
     p.add_argument("--synthetic", type=int, default=100,
                    help="synthetic training scenes (two images each; default 100)")

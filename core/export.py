@@ -184,12 +184,14 @@ def write_atomically(out_dir: Path, writers: dict[str, Callable[[Path], None]],
                      overwrite: bool) -> list[Path]:
     """Run each ``writers[name](tmp_path)``, then move every file into ``out_dir``.
 
-    Nothing appears under its final name unless all writers succeed. A folder
-    created here is removed again when they do not.
+    Nothing appears under its final name unless all writers succeed. Folders
+    created here (``out_dir`` and any missing parents) are removed again when
+    they do not.
     """
     out_dir = Path(out_dir)
     check_outputs(out_dir, overwrite, tuple(writers))
-    created = not out_dir.exists()
+    # Deepest first, up to the first folder that exists.
+    created = [p for p in (out_dir, *out_dir.parents) if not p.exists()]
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -210,9 +212,9 @@ def write_atomically(out_dir: Path, writers: dict[str, Callable[[Path], None]],
         for tmp, _ in staged:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
-        if created:
+        for folder in created:
             with contextlib.suppress(OSError):
-                out_dir.rmdir()
+                folder.rmdir()
         if isinstance(exc, OSError) and not isinstance(exc, OutputError):
             raise OutputError(f"{out_dir}: cannot write outputs ({exc})") from None
         raise

@@ -214,7 +214,7 @@ def read_region(source: str | Path, target_crs: CRS | None,
     elif crs is None and target_crs is not None:
         msg = f"{label}: polygon carries no CRS; assumed to be in the epochs' CRS"
         warnings.append(msg)
-        log.info(msg)
+        log.warning(msg)
     return Region(geom, target_crs, label, tuple(warnings))
 
 

@@ -325,6 +325,9 @@ def check_inputs(epoch1, epoch2, region, config: PipelineConfig, *, crs=None, re
         if info.point_count == 0:
             raise EmptyDataError(f"epoch {i} ({info.path}) holds no points")
     epochs = reading.reconcile_crs(info1, info2)
+    # Assumptions about the CRS are said at once, not only in run.json.
+    for warning in epochs.warnings:
+        log.warning(warning)
     reg = read_region(region, epochs.crs, region_crs)
     common = _check_coverage(reading.extent_in(info1, epochs.crs),
                              reading.extent_in(info2, epochs.crs), reg)

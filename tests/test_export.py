@@ -97,3 +97,16 @@ def test_outputs_get_the_usual_file_rights_not_private_ones(tmp_path):
     finally:
         os.umask(previous)
     assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+def test_a_failed_write_removes_the_folders_it_created_and_only_those(tmp_path):
+    (tmp_path / "kept").mkdir()
+    out = tmp_path / "kept" / "new" / "deeper" / "out"
+
+    def fails(path):
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OutputError, match="cannot write outputs"):
+        write_atomically(out, {"displacement.csv": fails}, overwrite=False)
+    assert [p.name for p in tmp_path.iterdir()] == ["kept"]
+    assert list((tmp_path / "kept").iterdir()) == []
