@@ -7,8 +7,9 @@ Usage::
 
 Under X (Xvfb) the whole screen is grabbed, as a user would see it; on the
 offscreen platform the window renders itself. The run uses the method
-``none`` unless ``--model`` names a checkpoint, because no default network
-ships yet. With ``--reference zero`` the nodes are coloured by error class.
+``none`` unless ``--model`` names a checkpoint (e.g. the shipped
+``resources/model/default.pt``). With ``--reference zero`` the nodes are
+coloured by error class.
 Prints what was shown (node counts, statistics) so a reader can check the
 picture against it.
 """

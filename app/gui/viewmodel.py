@@ -448,8 +448,9 @@ class ViewModel(QObject):
         source = self.region_source
         is_file = source not in (None, DRAWN, EDITED, FROM_PROJECT) and Path(source).exists()
         try:
+            # A drawn or edited polygon is in the working CRS by construction.
             region = read_region(source if is_file else self.region.geometry.wkt,
-                                 self.working_crs)
+                                 self.working_crs, None if is_file else self.working_crs)
         except SubsidenceError as exc:
             self._fail("The region cannot be used in the new CRS", exc)
             self.clear_region()
@@ -578,7 +579,7 @@ class ViewModel(QObject):
             return False
         geometry = polygons[0] if len(polygons) == 1 else shapely.MultiPolygon(polygons)
         try:
-            region = read_region(geometry.wkt, self.working_crs)
+            region = read_region(geometry.wkt, self.working_crs, self.working_crs)
         except SubsidenceError as exc:
             self.notice.emit(f"Region not changed: {exc}")
             return False
@@ -753,12 +754,14 @@ class ViewModel(QObject):
         p1, p2 = self._epochs[1].path, self._epochs[2].path
         wkt, config, model, crs = self.region.geometry.wkt, self.config, self.model, \
             self.crs_override
+        # The polygon is held in the working CRS; saying so spares a "no CRS" warning.
+        region_crs = self.working_crs
 
         def job(progress, cancelled):
             from core import pipeline
 
-            return pipeline.run(p1, p2, wkt, config, model=model, crs=crs, progress=progress,
-                                cancelled=cancelled)
+            return pipeline.run(p1, p2, wkt, config, model=model, crs=crs, region_crs=region_crs,
+                                progress=progress, cancelled=cancelled)
 
         self._run_inputs = self.inputs()
         self.run_job.start(job)
@@ -1102,6 +1105,8 @@ class ViewModel(QObject):
         p1, p2 = self._epochs[1].path, self._epochs[2].path
         wkt, config, model, crs = self.region.geometry.wkt, self.config, self.model, \
             self.crs_override
+        # The polygon is held in the working CRS; saying so spares a "no CRS" warning.
+        region_crs = self.working_crs
         reference, params, workers = self.reference_spec, self.postfilter_params, int(workers)
 
         def job(progress, cancelled):
@@ -1110,7 +1115,8 @@ class ViewModel(QObject):
 
             variants = default_variants(methods, postfilter=postfilter)
             return variants, compare(p1, p2, wkt, reference, variants, config, model=model,
-                                     crs=crs, workers=workers, postfilter_params=params,
+                                     crs=crs, region_crs=region_crs, workers=workers,
+                                     postfilter_params=params,
                                      progress=progress, cancelled=cancelled)
 
         self._compare_request = (self._compare_fingerprint(), params)
@@ -1488,7 +1494,8 @@ class ViewModel(QObject):
         self.colour_by = state.colour_by if state.colour_by in COLOUR_MODES else "auto"
         if state.region_wkt:
             try:
-                self._set_region(read_region(state.region_wkt, self.working_crs),
+                self._set_region(read_region(state.region_wkt, self.working_crs,
+                                             self.working_crs),
                                  state.region_source or FROM_PROJECT)
             except SubsidenceError as exc:
                 self._fail("The project's region cannot be used", exc)
