@@ -51,7 +51,7 @@ def _config_flags(p: argparse.ArgumentParser, cls) -> None:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``train`` on the CLI's subparsers."""
-    from app.console import path_argument
+    from app.console import number, path_argument
     from core.targets import TargetConfig
     from core.training import TrainingConfig
 
@@ -70,7 +70,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="ALS LAS/LAZ files with classified ground (class 2) and a CRS in "
                         "metres: synthetic scenes lie on their detrended relief, shifted, "
                         "rotated and scaled; unusable files are skipped with a warning")
-    p.add_argument("--relief-share", type=float, default=0.5,
+    p.add_argument("--relief-share", type=number, default=0.5,
                    help="share of synthetic scenes on real relief when --relief is given "
                         "(default 0.5)")
     p.add_argument("--real", type=Path, metavar="MANIFEST",

@@ -231,9 +231,9 @@ def transformer(source: CRS, target: CRS, what: str,
         accuracy = ("of unknown accuracy" if found.accuracy < 0
                     else f"accurate to {found.accuracy:g} m")
         raise CRSError(
-            f"{what} is in {describe(source)}, the UAV epoch in {describe(target)}; the best "
-            f"transformation PROJ knows here is {accuracy}, not the {tolerance:g} m the targets "
-            "need; reproject it with a precise transformation first")
+            f"{what} is in {describe(source)}; the best transformation PROJ knows to "
+            f"{describe(target)} is {accuracy}, not the {tolerance:g} m needed here; reproject "
+            "it with a precise transformation first")
     return found
 
 

@@ -536,6 +536,25 @@ def read_fields(info: CloudInfo, fields: tuple[str, ...], chunk_points: int = 1_
     return _field_chunks(info, tuple(fields), chunk_points, progress or Progress())
 
 
+#: The LAS fields :func:`last_returns` judges.
+RETURN_FIELDS = ("classification", "return_number", "number_of_returns", "withheld")
+
+
+def last_returns(values: dict, classes) -> np.ndarray:
+    """Mask of the points of ``classes`` that are last returns and not withheld.
+
+    ``values`` holds :data:`RETURN_FIELDS` (from :func:`read_fields`). A last
+    return has ``return_number`` equal to ``number_of_returns``, so writers
+    that leave both 0 count as single returns. This is the one rule for what
+    an ALS file's ground is, for references and for real terrain alike.
+    """
+    wanted = np.zeros(256, dtype=bool)
+    wanted[list(classes)] = True
+    return (wanted[np.asarray(values["classification"], dtype=np.int64)]
+            & (np.asarray(values["return_number"]) == np.asarray(values["number_of_returns"]))
+            & ~np.asarray(values["withheld"], dtype=bool))
+
+
 def _field_chunks(info: CloudInfo, fields: tuple[str, ...], chunk_points: int,
                   progress: Progress) -> Iterator[tuple]:
     """The chunk loop of :func:`read_fields`."""

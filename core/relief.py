@@ -64,8 +64,6 @@ _NORMALISED_ZERO = 0.05
 _NORMALISED_TOP = 1.0
 #: Ground flatter than this between its 1st and 99th percentiles has no relief (m).
 MIN_RANGE = 0.05
-#: The LAS fields the ground rule needs (as :func:`core.targets.read_ground`).
-_FIELDS = ("classification", "return_number", "number_of_returns", "withheld")
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,9 +144,8 @@ def _mirror(t: np.ndarray, length: float) -> np.ndarray:
 def ground_points(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The last returns of class 2 of an ALS cloud, in its CRS, Z in metres.
 
-    Kept as :func:`core.targets.read_ground` keeps them: ``return_number``
-    equal to ``number_of_returns`` (0 and 0 count as single returns) and not
-    withheld.
+    Kept by the rule :func:`core.targets.read_ground` keeps them by
+    (:func:`core.reading.last_returns`).
 
     Raises
     ------
@@ -170,10 +167,8 @@ def ground_points(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         raise CRSError(f"{info.path}: X/Y are in {', '.join(sorted(units))}; "
                        "relief needs a projected CRS in metres")
     parts = []
-    for x, y, z, f in reading.read_fields(info, _FIELDS):
-        keep = ((np.asarray(f["classification"]) == GROUND_CLASS)
-                & (np.asarray(f["return_number"]) == np.asarray(f["number_of_returns"]))
-                & ~np.asarray(f["withheld"], dtype=bool))
+    for x, y, z, f in reading.read_fields(info, reading.RETURN_FIELDS):
+        keep = reading.last_returns(f, (GROUND_CLASS,))
         parts.append((x[keep], y[keep], z[keep]))
     x, y, z = (np.concatenate([p[i] for p in parts]) if parts else np.zeros(0) for i in range(3))
     if not len(x):

@@ -91,8 +91,7 @@ TIN_BUFFER = 10.0
 #: Tiles whose UAV points are read in one pass over the file (a row of tiles).
 TILES_PER_READ = 8
 #: The LAS fields :func:`read_ground` needs beside the coordinates.
-_GROUND_FIELDS = ("classification", "return_number", "number_of_returns", "withheld",
-                  "point_source_id")
+_GROUND_FIELDS = (*reading.RETURN_FIELDS, "point_source_id")
 
 
 @dataclass(frozen=True)
@@ -311,16 +310,13 @@ def read_ground(info: reading.CloudInfo, bbox: BBox | None = None,
             raise CRSError(f"{path}: the ALS cloud has no CRS, the UAV epoch is in "
                            f"{describe(target_crs)}; give a crs")
         transformer = crs_transformer(info.horizontal_crs, target_crs, f"{path}", tolerance)
-    wanted = np.zeros(256, dtype=bool)
-    wanted[list(classes)] = True
     found = np.zeros(256, dtype=np.int64)
     parts, n_read = [], 0
     for x, y, z, f in reading.read_fields(info, _GROUND_FIELDS, chunk_points, progress):
         n_read += len(x)
         cls = np.asarray(f["classification"], dtype=np.int64)
         found += np.bincount(cls, minlength=256)
-        keep = (wanted[cls] & (np.asarray(f["return_number"]) == np.asarray(f["number_of_returns"]))
-                & ~np.asarray(f["withheld"], dtype=bool))
+        keep = reading.last_returns(f, classes)
         if keep.any():
             x, y, z = x[keep], y[keep], z[keep]
             strip = np.asarray(f["point_source_id"], dtype=np.int64)[keep]

@@ -27,6 +27,29 @@ from PySide6.QtWidgets import QApplication, QFileDialog, QMessageBox  # noqa: E4
 from app.gui import dialogs as app_dialogs  # noqa: E402
 
 Button = QMessageBox.StandardButton
+#: South-west corner of the 100 m square the ``canvas`` fixture shows.
+MAP_X0, MAP_Y0 = 500_000.0, 300_000.0
+
+
+@pytest.fixture
+def canvas(qtbot):
+    """A shown 600 x 600 map canvas zoomed to the 100 m square at ``MAP_X0, MAP_Y0``."""
+    from app.gui.canvas import MapCanvas, configure_pyqtgraph
+
+    configure_pyqtgraph()
+    c = MapCanvas()
+    qtbot.addWidget(c)
+    c.resize(600, 600)
+    c.show()
+    qtbot.waitExposed(c)
+    c.zoom_to((MAP_X0, MAP_Y0, MAP_X0 + 100, MAP_Y0 + 100))
+    qtbot.wait(20)
+    return c
+
+
+def map_pixel(canvas, x, y) -> QPoint:
+    """The widget pixel of map point ``(x, y)``."""
+    return canvas.mapFromScene(canvas.getPlotItem().vb.mapViewToScene(QPointF(x, y)))
 
 #: Where a QSettings() without a file name would go during the tests.
 SETTINGS_SANDBOX = tempfile.mkdtemp(prefix="subsidence-test-settings-")

@@ -8,31 +8,13 @@ import time
 
 import numpy as np
 import pytest
-import gui_conftest  # noqa: F401  (offscreen Qt)
-from PySide6.QtCore import QPoint, QPointF, Qt
+from gui_conftest import MAP_X0, MAP_Y0, canvas, map_pixel  # noqa: F401  (offscreen Qt)
+from PySide6.QtCore import QPoint, Qt
 
-from app.gui.canvas import MapCanvas, configure_pyqtgraph, nice_length
+from app.gui.canvas import configure_pyqtgraph, nice_length
 from app.gui.nodeview import NodeView, planned
 
-X0, Y0 = 500_000.0, 300_000.0
-
-
-@pytest.fixture
-def canvas(qtbot):
-    configure_pyqtgraph()
-    c = MapCanvas()
-    qtbot.addWidget(c)
-    c.resize(600, 600)
-    c.show()
-    qtbot.waitExposed(c)
-    c.zoom_to((X0, Y0, X0 + 100, Y0 + 100))
-    qtbot.wait(20)
-    return c
-
-
-def _pixel(canvas, x, y) -> QPoint:
-    scene = canvas.getPlotItem().vb.mapViewToScene(QPointF(x, y))
-    return canvas.mapFromScene(scene)
+X0, Y0 = MAP_X0, MAP_Y0
 
 
 def test_click_vertices_and_double_click_to_close(qtbot, canvas):
@@ -41,9 +23,9 @@ def test_click_vertices_and_double_click_to_close(qtbot, canvas):
     canvas.start_drawing()
     corners = [(X0 + 20, Y0 + 20), (X0 + 80, Y0 + 20), (X0 + 80, Y0 + 70), (X0 + 20, Y0 + 70)]
     for x, y in corners[:-1]:
-        qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton, pos=_pixel(canvas, x, y))
+        qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton, pos=map_pixel(canvas, x, y))
         qtbot.wait(300)          # longer than a double-click interval
-    last = _pixel(canvas, *corners[-1])
+    last = map_pixel(canvas, *corners[-1])
     # What a real double-click sends: press, release, double-click, release.
     qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton, pos=last)
     qtbot.mouseDClick(canvas.viewport(), Qt.MouseButton.LeftButton, pos=last)
@@ -57,7 +39,7 @@ def test_escape_cancels_drawing(qtbot, canvas):
     canvas.polygonDrawn.connect(drawn.append)
     canvas.start_drawing()
     qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton,
-                     pos=_pixel(canvas, X0 + 10, Y0 + 10))
+                     pos=map_pixel(canvas, X0 + 10, Y0 + 10))
     qtbot.keyClick(canvas, Qt.Key.Key_Escape)
     assert not canvas.drawing and drawn == []
 
@@ -67,7 +49,7 @@ def test_dragging_a_vertex_edits_the_polygon(qtbot, canvas):
     canvas.polygonEdited.connect(edits.append)
     square = [(X0 + 20, Y0 + 20), (X0 + 80, Y0 + 20), (X0 + 80, Y0 + 80), (X0 + 20, Y0 + 80)]
     canvas.set_region([[square]])
-    start, end = _pixel(canvas, X0 + 80, Y0 + 80), _pixel(canvas, X0 + 90, Y0 + 90)
+    start, end = map_pixel(canvas, X0 + 80, Y0 + 80), map_pixel(canvas, X0 + 90, Y0 + 90)
     qtbot.mousePress(canvas.viewport(), Qt.MouseButton.LeftButton, pos=start)
     for k in range(1, 6):
         step = start + (end - start) * (k / 5)
@@ -90,7 +72,7 @@ def test_adding_a_vertex_on_an_edge(qtbot, canvas):
     edits = []
     canvas.polygonEdited.connect(edits.append)
     qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton,
-                     pos=_pixel(canvas, X0 + 50, Y0 + 20))
+                     pos=map_pixel(canvas, X0 + 50, Y0 + 20))
     qtbot.waitUntil(lambda: edits != [])
     assert len(edits[-1][0][0]) == 5
 
@@ -116,7 +98,7 @@ def test_error_classes_fill_the_legend_and_undetermined_are_hollow(canvas):
 
 def _colour_at(canvas, x, y) -> tuple[int, int, int]:
     """The rendered map's colour at map coordinates ``(x, y)``."""
-    p = _pixel(canvas, x, y)
+    p = map_pixel(canvas, x, y)
     c = canvas.render_image().pixelColor(p.x(), p.y())
     return c.red(), c.green(), c.blue()
 
@@ -221,11 +203,11 @@ def test_hover_picks_the_node_under_a_resting_cursor(qtbot, canvas):
     hovered = []
     canvas.nodeHovered.connect(hovered.append)
     target = 4321
-    qtbot.mouseMove(canvas.viewport(), pos=_pixel(canvas, view.x[target], view.y[target]))
+    qtbot.mouseMove(canvas.viewport(), pos=map_pixel(canvas, view.x[target], view.y[target]))
     qtbot.waitUntil(lambda: hovered != [])
     assert hovered == [target]
     # moving within the same node reports nothing new
-    qtbot.mouseMove(canvas.viewport(), pos=_pixel(canvas, view.x[target] + 0.1, view.y[target]))
+    qtbot.mouseMove(canvas.viewport(), pos=map_pixel(canvas, view.x[target] + 0.1, view.y[target]))
     qtbot.wait(3 * canvas._hover_timer.interval())
     assert hovered == [target]
 
@@ -242,14 +224,14 @@ def test_hover_picking_is_throttled_and_off_while_panning(qtbot, canvas, monkeyp
     interval = canvas._hover_timer.interval()
     t0 = time.monotonic()
     for k in range(40):
-        qtbot.mouseMove(canvas.viewport(), pos=_pixel(canvas, X0 + 10 + k, Y0 + 50))
+        qtbot.mouseMove(canvas.viewport(), pos=map_pixel(canvas, X0 + 10 + k, Y0 + 50))
     allowed = 1 + int(1000 * (time.monotonic() - t0) // interval)
     assert len(picks) <= min(allowed, 40)
     qtbot.wait(3 * interval)
     assert 1 <= len(picks) <= allowed + 1
     # a drag (panning) never picks
     picks.clear()
-    start = _pixel(canvas, X0 + 50, Y0 + 50)
+    start = map_pixel(canvas, X0 + 50, Y0 + 50)
     qtbot.mousePress(canvas.viewport(), Qt.MouseButton.LeftButton, pos=start)
     for k in range(1, 11):
         qtbot.mouseMove(canvas.viewport(), pos=start + QPoint(5 * k, 0))
@@ -270,7 +252,7 @@ def test_every_part_of_a_multipolygon_is_editable_and_removable(qtbot, canvas):
     canvas.polygonEdited.connect(edits.append)
     canvas.regionRemoved.connect(lambda: removed.append(True))
     # drag the north-east corner of the east part
-    start, end = _pixel(canvas, X0 + 90, Y0 + 90), _pixel(canvas, X0 + 95, Y0 + 95)
+    start, end = map_pixel(canvas, X0 + 90, Y0 + 90), map_pixel(canvas, X0 + 95, Y0 + 95)
     qtbot.mousePress(canvas.viewport(), Qt.MouseButton.LeftButton, pos=start)
     for k in range(1, 6):
         qtbot.mouseMove(canvas.viewport(), pos=start + (end - start) * (k / 5))

@@ -7,36 +7,19 @@ read back from the rendered widget.
 
 import numpy as np
 import pytest
-import gui_conftest  # noqa: F401  (offscreen Qt)
-from PySide6.QtCore import QPoint, QPointF, Qt
+from gui_conftest import MAP_X0, MAP_Y0, canvas, map_pixel  # noqa: F401  (offscreen Qt)
+from PySide6.QtCore import QPointF, Qt
 
-from app.gui.canvas import CLASS_COLOURS, DOT_SIZE, MapCanvas, configure_pyqtgraph
+from app.gui.canvas import CLASS_COLOURS, DOT_SIZE
 from app.gui.nodeview import NodeView
 
-X0, Y0 = 500_000.0, 300_000.0
-
-
-@pytest.fixture
-def canvas(qtbot):
-    configure_pyqtgraph()
-    c = MapCanvas()
-    qtbot.addWidget(c)
-    c.resize(600, 600)
-    c.show()
-    qtbot.waitExposed(c)
-    c.zoom_to((X0, Y0, X0 + 100, Y0 + 100))
-    qtbot.wait(20)
-    return c
-
-
-def _pixel(canvas, x, y) -> QPoint:
-    return canvas.mapFromScene(canvas.getPlotItem().vb.mapViewToScene(QPointF(x, y)))
+X0, Y0 = MAP_X0, MAP_Y0
 
 
 def _patch(canvas, x, y, half=8) -> np.ndarray:
     """The rendered RGB pixels within ``half`` of map point ``(x, y)``."""
     image = canvas.render_image()
-    p = _pixel(canvas, x, y)
+    p = map_pixel(canvas, x, y)
     return np.array([[image.pixelColor(p.x() + i, p.y() + j).getRgb()[:3]
                       for i in range(-half, half + 1)] for j in range(-half, half + 1)])
 
@@ -85,7 +68,7 @@ def test_a_node_on_a_region_corner_is_drawn_over_its_handle(qtbot, canvas):
     # the handle under it still drags
     edits = []
     canvas.polygonEdited.connect(edits.append)
-    start, end = _pixel(canvas, *corner), _pixel(canvas, X0 + 23.3, Y0 + 16.7)
+    start, end = map_pixel(canvas, *corner), map_pixel(canvas, X0 + 23.3, Y0 + 16.7)
     qtbot.mousePress(canvas.viewport(), Qt.MouseButton.LeftButton, pos=start)
     for k in range(1, 6):
         qtbot.mouseMove(canvas.viewport(), pos=start + (end - start) * (k / 5))
@@ -100,16 +83,16 @@ def test_a_rubber_band_follows_the_cursor_while_drawing(qtbot, canvas):
     canvas.start_drawing()
     assert canvas.rubber_band() == []
     qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton,
-                     pos=_pixel(canvas, X0 + 20, Y0 + 20))
-    qtbot.mouseMove(canvas.viewport(), pos=_pixel(canvas, X0 + 60, Y0 + 40))
+                     pos=map_pixel(canvas, X0 + 20, Y0 + 20))
+    qtbot.mouseMove(canvas.viewport(), pos=map_pixel(canvas, X0 + 60, Y0 + 40))
     qtbot.waitUntil(lambda: len(canvas.rubber_band()) == 2)
     first, cursor = canvas.rubber_band()
     np.testing.assert_allclose(first, (X0 + 20, Y0 + 20), atol=0.5)
     np.testing.assert_allclose(cursor, (X0 + 60, Y0 + 40), atol=0.5)
     qtbot.wait(300)                                      # not a double-click
     qtbot.mouseClick(canvas.viewport(), Qt.MouseButton.LeftButton,
-                     pos=_pixel(canvas, X0 + 60, Y0 + 40))
-    qtbot.mouseMove(canvas.viewport(), pos=_pixel(canvas, X0 + 70, Y0 + 80))
+                     pos=map_pixel(canvas, X0 + 60, Y0 + 40))
+    qtbot.mouseMove(canvas.viewport(), pos=map_pixel(canvas, X0 + 70, Y0 + 80))
     # from the last vertex to the cursor, and back to the first: the polygon a close gives
     qtbot.waitUntil(lambda: len(canvas.rubber_band()) == 3)
     np.testing.assert_allclose(canvas.rubber_band(), [(X0 + 60, Y0 + 40), (X0 + 70, Y0 + 80),
@@ -148,7 +131,7 @@ def test_a_legend_the_user_moved_stays_there(qtbot, canvas):
     qtbot.wait(20)
     legend = canvas._legend
     start = canvas.mapFromScene(legend.sceneBoundingRect().center())
-    end = _pixel(canvas, X0 + 50, Y0 + 50)
+    end = map_pixel(canvas, X0 + 50, Y0 + 50)
     qtbot.mousePress(canvas.viewport(), Qt.MouseButton.LeftButton, pos=start)
     for k in range(1, 6):
         qtbot.mouseMove(canvas.viewport(), pos=start + (end - start) * (k / 5))

@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 import pytest
-from gui_conftest import dialogs, settings, window  # noqa: F401
+from gui_conftest import dialogs, ran, settings, window  # noqa: F401
 from pyproj import CRS
 from PySide6.QtCore import QPointF
 from shapely.geometry import box
@@ -25,21 +25,6 @@ from core.nodes import NodeGrid, Region
 from core.pipeline import RunResult
 
 X0, Y0 = BARE.origin
-
-
-@pytest.fixture
-def ran(qtbot, window, bare_pair, zero_model):
-    """The window after a U-Net run on 25 nodes at ulim = 20 cm."""
-    vm = window.vm
-    window.open_epoch(1, bare_pair["epoch1"])
-    window.open_epoch(2, bare_pair["epoch2"])
-    vm.set_region_vertices([(X0, Y0), (X0 + 20, Y0), (X0 + 20, Y0 + 20), (X0, Y0 + 20)])
-    vm.set_spacing(5.0)
-    vm.set_model(zero_model)
-    with qtbot.waitSignal(vm.run_job.finished, timeout=60_000):
-        assert vm.start_run()
-    assert len(vm.display.nodes) == 25
-    return window
 
 
 def _choose_reference_file(window, dialogs, path):
